@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -89,15 +88,38 @@ class PinholeRadtan:
         d = self.distort_normalized(xy)
         return np.stack([self.fx * d[:, 0] + self.cx, self.fy * d[:, 1] + self.cy], axis=1)
 
-    def undistort_to_normalized(self, pixels: npt.ArrayLike) -> F64:
-        """Inverts projection: distorted pixels (N, 2) to undistorted normalized coordinates (N, 2)."""
-        px = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+    def _distortion_jacobian(self, xy: F64) -> F64:
+        """d(distorted)/d(undistorted) for normalized coordinates (N, 2), as (N, 2, 2)."""
+        k1, k2, p1, p2, k3 = self.dist
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+        J = np.empty((xy.shape[0], 2, 2))
+        J[:, 0, 0] = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+        J[:, 0, 1] = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+        J[:, 1, 0] = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+        J[:, 1, 1] = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+        return J
+
+    def undistort_to_normalized(self, pixels: npt.ArrayLike, iterations: int = 12) -> F64:
+        """Inverts projection: distorted pixels (N, 2) to undistorted normalized coordinates (N, 2).
+
+        Newton's method on the distortion polynomial, vectorized; converges to ~1e-12 within the image for
+        any lens whose distortion is monotonic over it.
+        """
+        px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        target = (px - [self.cx, self.cy]) / [self.fx, self.fy]
         if not any(self.dist):
-            xy = (px.reshape(-1, 2) - [self.cx, self.cy]) / [self.fx, self.fy]
-            return np.asarray(xy, dtype=np.float64)
-        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
-        out = cv2.undistortPointsIter(px, self.K, self.dist_array, None, None, criteria)
-        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+            return np.asarray(target, dtype=np.float64)
+        xy = target.copy()
+        for _ in range(iterations):
+            residual = self.distort_normalized(xy) - target
+            step = np.linalg.solve(self._distortion_jacobian(xy), residual[:, :, None])[:, :, 0]
+            xy -= step
+            if np.max(np.abs(step)) < 1e-13:
+                break
+        return np.asarray(xy, dtype=np.float64)
 
     def pixel_rays(self) -> F64:
         """Unit-z ray directions (H, W, 3) in the camera frame through every (distorted) pixel centre."""

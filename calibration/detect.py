@@ -1,0 +1,197 @@
+"""Finding a calibration target's corners in an image, with OpenCV 5's aruco module.
+
+``detect_target(target, image)`` returns a ``TargetDetection``: corner ids, their sub-pixel image positions and
+the matching board-frame points, ready for ``cv2.calibrateCamera`` / ``solvePnP``. The board traps are handled
+here, from the target definition: Kalibr's 2-bit tag border (``markerBorderBits = 2``), inverted ChArUco prints
+(the image is inverted before detection) and OpenCV's pre-4.6 ChArUco layout (``setLegacyPattern``).
+
+A frame in which the board is not seen gives an empty detection, not an error: that is normal while a board is
+carried around a rig. Errors are for images that cannot be searched at all.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from calibration.errors import CalibrationError
+from calibration.targets import AprilGridTarget, CharucoTarget, aruco_dictionary
+
+log = logging.getLogger(__name__)
+
+F64 = npt.NDArray[np.float64]
+I32 = npt.NDArray[np.int32]
+
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
+
+
+class DetectionError(CalibrationError):
+    """An image cannot be searched for a target (wrong type, shape or depth)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TargetDetection:
+    """The corners of one target found in one image, sorted by id."""
+
+    corner_ids: I32  # (N,) int32, ids as in the target's ``corner_ids``
+    image_points_px: F64  # (N, 2) float64, distorted pixel coordinates (OpenCV: pixel centres at integers)
+    board_points_m: F64  # (N, 3) float64, board frame, z = 0
+    marker_ids: I32  # (M,) int32, the tags / aruco markers decoded (diagnostics: markers but no corners)
+
+    def __len__(self) -> int:
+        return int(self.corner_ids.shape[0])
+
+    @property
+    def empty(self) -> bool:
+        return len(self) == 0
+
+    @classmethod
+    def none(cls, marker_ids: npt.ArrayLike = ()) -> TargetDetection:
+        return cls(
+            np.zeros(0, np.int32),
+            np.zeros((0, 2)),
+            np.zeros((0, 3)),
+            np.asarray(marker_ids, dtype=np.int32).ravel(),
+        )
+
+
+def to_grey_u8(image: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+    """An 8-bit grey image (H, W) from grey, BGR or BGRA uint8; DetectionError for anything else."""
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        raise DetectionError(
+            f"target detection needs an 8-bit image, got dtype {img.dtype}: "
+            "convert first (e.g. np.clip(img * 255, 0, 255).astype(np.uint8) for linear float images)"
+        )
+    if img.ndim == 2:
+        grey = img
+    elif img.ndim == 3 and img.shape[2] == 3:
+        grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        grey = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
+    elif img.ndim == 3 and img.shape[2] == 1:
+        grey = img[:, :, 0]
+    else:
+        raise DetectionError(f"target detection needs an (H, W) or (H, W, 3) image, got shape {img.shape}")
+    if min(grey.shape) < 16:
+        raise DetectionError(f"image of {grey.shape[1]}x{grey.shape[0]} pixels is too small to hold a target")
+    return np.ascontiguousarray(grey)
+
+
+class AprilGridDetector:
+    """Detects a Kalibr AprilGrid: aruco tag36h11 with the grid's border bits, then corner refinement.
+
+    Each tag corner is an X junction with one of Kalibr's corner squares, so ``cornerSubPix`` converges on it;
+    its window is sized per tag to stay inside the tag's black border.
+    """
+
+    def __init__(self, target: AprilGridTarget) -> None:
+        self.target = target
+        params = cv2.aruco.DetectorParameters()
+        params.markerBorderBits = target.border_bits
+        # 8 samples per bit (default 4) decodes small, blurred tags more reliably (EuRoC: 36/36 instead of 35).
+        params.perspectiveRemovePixelPerCell = 8
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(target.dictionary), params)
+        n_bits = int(aruco_dictionary(target.dictionary).markerSize) + 2 * target.border_bits
+        # half-window as a fraction of the tag edge: 70 % of the border depth or of the corner square
+        self._window_fraction = 0.7 * min(target.border_bits / n_bits, target.tag_spacing)
+
+    def detect(self, image: npt.ArrayLike, *, refine: bool = True) -> TargetDetection:
+        grey = to_grey_u8(image)
+        corners, ids, _rejected = self._detector.detectMarkers(grey)
+        if ids is None or len(ids) == 0:
+            return TargetDetection.none()
+        tag_ids = ids.ravel().astype(np.int64)
+        quads = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+        first, n = self.target.code_offset, self.target.n_tags
+        on_board = (tag_ids >= first) & (tag_ids < first + n)
+        unique, counts = np.unique(tag_ids, return_counts=True)
+        duplicated = np.isin(tag_ids, unique[counts > 1])
+        if duplicated.any():
+            log.debug("dropping tags seen twice in one image: %s", sorted(set(tag_ids[duplicated].tolist())))
+        keep = on_board & ~duplicated
+        tag_ids, quads = tag_ids[keep], quads[keep]
+        if tag_ids.size == 0:
+            return TargetDetection.none(ids.ravel())
+        if refine:
+            quads = self._refine(grey, quads)
+        corner_ids = (tag_ids[:, None] * 4 + np.arange(4)[None, :]).ravel()
+        pts = quads.reshape(-1, 2)
+        order = np.argsort(corner_ids, kind="stable")
+        corner_ids = corner_ids[order].astype(np.int32)
+        return TargetDetection(
+            corner_ids, pts[order], self.target.board_points(corner_ids), tag_ids.astype(np.int32)
+        )
+
+    def _refine(self, grey: npt.NDArray[np.uint8], quads: F64) -> F64:
+        edges = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=2)  # (T, 4)
+        half = np.clip(np.round(self._window_fraction * edges.min(axis=1)), 2, 25).astype(np.int64)
+        out = quads.copy()
+        for w in np.unique(half):
+            sel = np.flatnonzero(half == w)
+            pts = quads[sel].reshape(-1, 1, 2).astype(np.float32)
+            refined = cv2.cornerSubPix(grey, pts, (int(w), int(w)), (-1, -1), _SUBPIX_CRITERIA)
+            refined = refined.reshape(-1, 4, 2).astype(np.float64)
+            # a corner that wandered off (occlusion, glare) keeps its aruco estimate
+            moved = np.linalg.norm(refined - quads[sel], axis=2) > w
+            refined[moved] = quads[sel][moved]
+            out[sel] = refined
+        return out
+
+
+class CharucoDetector:
+    """Detects an OpenCV ChArUco board (legacy layout and inverted prints as the target says)."""
+
+    def __init__(self, target: CharucoTarget) -> None:
+        self.target = target
+        self._board = target.opencv_board()
+        params = cv2.aruco.DetectorParameters()
+        params.markerBorderBits = 1
+        self._detector = cv2.aruco.CharucoDetector(self._board, cv2.aruco.CharucoParameters(), params)
+
+    def detect(self, image: npt.ArrayLike, *, refine: bool = True) -> TargetDetection:
+        grey = to_grey_u8(image)
+        if self.target.inverted:
+            grey = 255 - grey
+        ch_corners, ch_ids, _m_corners, m_ids = self._detector.detectBoard(grey)
+        marker_ids = np.zeros(0, np.int32) if m_ids is None else m_ids.ravel().astype(np.int32)
+        if ch_ids is None or len(ch_ids) == 0:
+            if marker_ids.size >= 4:
+                log.debug(
+                    "%d ChArUco markers but no corners: check squares_x/squares_y and legacy_pattern",
+                    marker_ids.size,
+                )
+            return TargetDetection.none(marker_ids)
+        ids = ch_ids.ravel().astype(np.int32)
+        pts = np.asarray(ch_corners, dtype=np.float64).reshape(-1, 2)
+        order = np.argsort(ids, kind="stable")
+        ids, pts = ids[order], pts[order]
+        return TargetDetection(ids, pts, self.target.board_points(ids), marker_ids)
+
+
+TargetDetector = AprilGridDetector | CharucoDetector
+
+_DETECTORS: dict[str, type[AprilGridDetector] | type[CharucoDetector]] = {
+    "aprilgrid": AprilGridDetector,
+    "charuco": CharucoDetector,
+}
+
+
+@functools.lru_cache(maxsize=16)
+def make_detector(target: AprilGridTarget | CharucoTarget) -> TargetDetector:
+    """The detector for a target (cached: targets are frozen and hashable)."""
+    cls = _DETECTORS[target.kind]
+    return cls(target)  # type: ignore[arg-type]
+
+
+def detect_target(
+    target: AprilGridTarget | CharucoTarget, image: npt.ArrayLike, *, refine: bool = True
+) -> TargetDetection:
+    """Finds ``target`` in an 8-bit grey or BGR image; an empty detection when it is not seen."""
+    return make_detector(target).detect(image, refine=refine)

@@ -1,0 +1,241 @@
+"""The rig configuration: cameras, trigger box, storage, daemon, and (for simulated rigs) the simulated stage.
+
+Pydantic models, frozen, unknown keys refused, every field described. YAML files live in ``configs/rigs/``;
+load them with :func:`load_rig_config`, which turns any mistake into one clear :class:`ConfigError`.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from rig.configio import load_model
+
+CAMERA_ID = r"^[a-z0-9][a-z0-9_-]{0,31}$"
+
+
+class Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Resolution(Frozen):
+    """An image size in pixels; YAML may also say ``1280x800``."""
+
+    width: int = Field(gt=0, le=8192, description="image width in pixels")
+    height: int = Field(gt=0, le=8192, description="image height in pixels")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_text(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", value)
+            if not m:
+                raise ValueError(f"resolution must look like '1280x800', got {value!r}")
+            return {"width": int(m.group(1)), "height": int(m.group(2))}
+        return value
+
+    def __str__(self) -> str:
+        return f"{self.width}x{self.height}"
+
+
+class ExposureConfig(Frozen):
+    """Colour exposure. Lock it (manual) on every synced camera: auto-exposure skews mid-exposure timestamps."""
+
+    mode: Literal["manual", "auto"] = Field("manual", description="manual (locked, required while synced) or auto")
+    exposure_us: int = Field(8000, ge=20, le=33000, description="exposure time in microseconds (manual mode)")
+    iso: int = Field(400, ge=100, le=1600, description="sensor sensitivity (manual mode)")
+
+
+class ColourConfig(Frozen):
+    """The colour stream."""
+
+    resolution: Resolution = Field(Resolution(width=1280, height=800), description="colour image size")
+    encoding: Literal["mjpeg", "h265"] = Field(
+        "mjpeg", description="on-device encoder: mjpeg (every frame a keyframe) or h265 (smaller, needs decoding)"
+    )
+    jpeg_quality: int = Field(92, ge=1, le=100, description="MJPEG quality (1-100)")
+    bitrate_kbps: int = Field(20000, ge=500, le=200000, description="H.265 bitrate in kbit/s")
+
+
+class DepthConfig(Frozen):
+    """The stereo depth stream, aligned to the colour camera (16-bit millimetres)."""
+
+    enabled: bool = Field(True, description="stream depth from the stereo pair")
+    resolution: Resolution = Field(Resolution(width=640, height=400), description="depth image size (aligned to colour)")
+    preset: Literal["default", "fast_accuracy", "fast_density", "accuracy", "density", "high_detail", "robotics", "face"] = (
+        Field("fast_accuracy", description="StereoDepth preset mode (depthai PresetMode, lower case)")
+    )
+    subpixel: bool = Field(True, description="sub-pixel disparity (finer depth steps at range)")
+    subpixel_fraction_bits: int = Field(3, ge=3, le=5, description="sub-pixel fractional bits (3, 4 or 5)")
+    lr_check: bool = Field(True, description="left-right consistency check (removes occlusion errors)")
+    extended_disparity: bool = Field(False, description="extended disparity (closer minimum depth)")
+    min_depth_mm: int = Field(350, ge=50, le=20000, description="depth below this is reported as 0 (invalid)")
+    max_depth_mm: int = Field(8000, ge=100, le=65535, description="depth above this is reported as 0 (invalid)")
+
+    @model_validator(mode="after")
+    def _range(self) -> DepthConfig:
+        if self.min_depth_mm >= self.max_depth_mm:
+            raise ValueError(f"min_depth_mm ({self.min_depth_mm}) must be below max_depth_mm ({self.max_depth_mm})")
+        return self
+
+
+SyncRole = Literal["input", "output", "off"]
+
+
+class CameraBase(Frozen):
+    id: str = Field(pattern=CAMERA_ID, description="short camera name used everywhere (lower case, e.g. cam0)")
+    fps: float = Field(30.0, gt=0, le=120, description="frame rate; with hardware sync, the trigger rate rules")
+    colour: ColourConfig = Field(ColourConfig(), description="colour stream settings")
+    depth: DepthConfig = Field(DepthConfig(), description="depth stream settings")
+    exposure: ExposureConfig = Field(ExposureConfig(), description="colour exposure settings")
+    sync_role: SyncRole = Field(
+        "input",
+        description="frame sync: input (FSYNC driven by the trigger box or a master), output (this camera "
+        "drives FSYNC), off (free running, software sync only)",
+    )
+
+
+class PoseConfig(Frozen):
+    """Where a simulated camera stands: position, the point it looks at, roll about its optical axis."""
+
+    position_m: tuple[float, float, float] = Field(description="camera centre in the world frame (metres, z up)")
+    look_at_m: tuple[float, float, float] = Field((0.0, 0.0, 1.0), description="point the optical axis goes through")
+    roll_deg: float = Field(0.0, ge=-180, le=180, description="roll about the optical axis (90 = portrait)")
+
+
+class LensConfig(Frozen):
+    """The simulated colour lens (depth is aligned to it)."""
+
+    hfov_deg: float = Field(80.0, gt=10, lt=150, description="horizontal field of view in degrees")
+    distortion: tuple[float, float, float, float, float] = Field(
+        (-0.08, 0.02, 0.0005, -0.0003, 0.0), description="OpenCV radtan coefficients k1 k2 p1 p2 k3"
+    )
+    principal_offset_px: tuple[float, float] = Field((0.0, 0.0), description="principal point offset from centre")
+
+
+class StereoNoiseConfig(Frozen):
+    """The simulated stereo depth engine's error model."""
+
+    baseline_m: float = Field(0.075, gt=0.01, lt=1.0, description="stereo baseline (OAK-D: 7.5 cm)")
+    stereo_hfov_deg: float = Field(72.0, gt=10, lt=150, description="stereo imager horizontal field of view")
+    disparity_sigma_px: float = Field(0.06, ge=0.0, le=2.0, description="disparity noise, 1 sigma, pixels")
+    edge_hole_prob: float = Field(0.35, ge=0, le=1, description="share of depth-edge pixels lost")
+    edge_flying_prob: float = Field(0.35, ge=0, le=1, description="share of depth-edge pixels flying between surfaces")
+    random_hole_prob: float = Field(0.002, ge=0, le=1, description="share of other pixels lost at random")
+
+
+class SimCameraConfig(CameraBase):
+    """A simulated OAK-like RGB-D camera standing in the simulated world."""
+
+    kind: Literal["sim"] = Field("sim", description="camera backend")
+    device_id: str = Field("", description="simulated device id (defaults to SIM-<id>)")
+    pose: PoseConfig = Field(description="where the camera stands and looks")
+    lens: LensConfig = Field(LensConfig(), description="colour lens model")
+    stereo: StereoNoiseConfig = Field(StereoNoiseConfig(), description="depth error model")
+
+
+class OakCameraConfig(CameraBase):
+    """A Luxonis OAK device (USB or PoE) driven through depthai."""
+
+    kind: Literal["oak"] = Field("oak", description="camera backend")
+    device_id: str = Field(
+        min_length=1, description="device MXID (USB) or IP address (PoE); `rig devices` lists what is attached"
+    )
+    connection: Literal["auto", "usb", "poe"] = Field("auto", description="how the device is reached")
+    colour_socket: Literal["CAM_A", "CAM_B", "CAM_C", "CAM_D"] = Field("CAM_A", description="colour sensor socket")
+
+
+CameraConfig = Annotated[SimCameraConfig | OakCameraConfig, Field(discriminator="kind")]
+
+
+class TriggerBoxConfig(Frozen):
+    """The hardware trigger box driving every camera's FSYNC input."""
+
+    enabled: bool = Field(True, description="use the trigger box; false runs free with software sync")
+    port: str = Field(description="serial port (e.g. /dev/ttyACM0), or 'sim' for the built-in emulator")
+    baud: int = Field(115200, description="serial baud rate")
+    rate_hz: float = Field(30.0, gt=0, le=120, description="trigger pulse rate")
+    pulse_width_us: int = Field(1000, ge=10, le=10000, description="pulse width")
+    on_loss: Literal["fallback_software", "stop"] = Field(
+        "fallback_software", description="when the box is lost: fall back to software sync (with an alarm) or stop"
+    )
+
+
+class StorageConfig(Frozen):
+    takes_dir: Path = Field(Path("takes"), description="folder for takes (relative to the daemon's working dir)")
+    min_free_gb: float = Field(5.0, ge=0, description="stop a take cleanly before free space falls below this")
+
+
+class DaemonConfig(Frozen):
+    host: str = Field("127.0.0.1", description="address the API listens on (loopback by default)")
+    port: int = Field(8765, ge=1, le=65535, description="TCP port of the API")
+
+
+class StageConfig(Frozen):
+    """The simulated studio: floor and backdrop."""
+
+    floor_size_m: float = Field(10.0, gt=1, le=60, description="side of the square floor (cover the backdrop)")
+    backdrop_radius_m: float = Field(4.5, gt=1, le=50, description="radius of the cylindrical backdrop (0 = none)")
+    backdrop_height_m: float = Field(3.0, gt=0.5, le=20, description="backdrop height")
+    lighting_ambient: float = Field(0.35, ge=0, le=2, description="ambient light level")
+
+
+class SimWorldConfig(Frozen):
+    """The simulated world a sim rig looks at."""
+
+    seed: int = Field(0, ge=0, description="seed for everything random in the world (same seed, same frames)")
+    stage: StageConfig = Field(StageConfig(), description="studio floor and backdrop")
+
+
+class RigConfig(Frozen):
+    """A capture rig: its cameras, their sync, where takes go, and how the daemon is reached."""
+
+    name: str = Field(min_length=1, description="rig name shown to the operator")
+    description: str = Field("", description="free text")
+    cameras: list[CameraConfig] = Field(min_length=1, max_length=32, description="the cameras (2 to 16 typical)")
+    trigger_box: TriggerBoxConfig | None = Field(None, description="hardware trigger box; omit for software sync")
+    storage: StorageConfig = Field(StorageConfig(), description="take storage")
+    daemon: DaemonConfig = Field(DaemonConfig(), description="daemon API address")
+    sim: SimWorldConfig = Field(SimWorldConfig(), description="the simulated world (used by sim cameras)")
+
+    @field_validator("cameras")
+    @classmethod
+    def _unique_ids(cls, cameras: list[CameraConfig]) -> list[CameraConfig]:
+        seen: set[str] = set()
+        for cam in cameras:
+            if cam.id in seen:
+                raise ValueError(f"camera id '{cam.id}' is used twice: give every camera its own id")
+            seen.add(cam.id)
+        return cameras
+
+    @model_validator(mode="after")
+    def _sync_consistent(self) -> RigConfig:
+        outputs = [c.id for c in self.cameras if c.sync_role == "output"]
+        if len(outputs) > 1:
+            raise ValueError(f"only one camera can drive FSYNC (sync_role: output), got {', '.join(outputs)}")
+        if self.trigger_box is not None and self.trigger_box.enabled and outputs:
+            raise ValueError(
+                f"camera {outputs[0]} drives FSYNC while a trigger box is enabled: set its sync_role to input"
+            )
+        synced = [c for c in self.cameras if c.sync_role != "off"]
+        for cam in synced:
+            if cam.exposure.mode == "auto":
+                raise ValueError(
+                    f"camera {cam.id} is hardware-synced with auto exposure: set exposure.mode: manual "
+                    "(auto exposure skews timestamps by ~13 ms between synced OAKs)"
+                )
+        return self
+
+    def camera(self, camera_id: str) -> CameraConfig:
+        for cam in self.cameras:
+            if cam.id == camera_id:
+                return cam
+        raise KeyError(f"no camera '{camera_id}' in rig {self.name}; cameras: {', '.join(c.id for c in self.cameras)}")
+
+
+def load_rig_config(path: str | Path) -> RigConfig:
+    """Loads and validates a rig YAML file. Raises ConfigError naming the file and field on any mistake."""
+    return load_model(RigConfig, path)

@@ -1,0 +1,22 @@
+"""Validates any config file in ``configs/`` by recognising what it is."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rig.configio import read_yaml
+from rig.errors import ConfigError
+
+
+def check_config_file(path: str | Path) -> str:
+    """Loads and validates one YAML config; returns its kind ('rig', 'target'); raises ConfigError."""
+    p = Path(path)
+    data = read_yaml(p)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping at the top level, got {type(data).__name__}")
+    if "cameras" in data:
+        from rig.config import load_rig_config
+
+        load_rig_config(p)
+        return "rig"
+    raise ConfigError(f"{p}: not a known config (a rig has 'cameras'); see configs/ for examples")

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The test run, from nothing: set up, then lint (ruff), types (mypy), tests (pytest; extra arguments go to it).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/setup.sh
+echo "== ruff"
+.venv/bin/ruff check .
+.venv/bin/ruff format --check .
+echo "== mypy"
+.venv/bin/mypy
+echo "== pytest"
+exec .venv/bin/python -m pytest "$@"
