@@ -33,7 +33,9 @@ class PinholeRadtan:
         if self.fx <= 0 or self.fy <= 0:
             raise CameraModelError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if len(self.dist) != 5:
-            raise CameraModelError(f"radtan distortion needs 5 coefficients (k1 k2 p1 p2 k3), got {len(self.dist)}")
+            raise CameraModelError(
+                f"radtan distortion needs 5 coefficients (k1 k2 p1 p2 k3), got {len(self.dist)}"
+            )
 
     @classmethod
     def from_fov(

@@ -32,7 +32,15 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from calibration.errors import TargetError
 
@@ -193,10 +201,14 @@ class AprilGridTarget(_TargetBase):
     tag_spacing: float = Field(
         ..., gt=0, le=1.0, description="Gap between tags as a fraction of tag_size_m (Kalibr tagSpacing)."
     )
-    tag_family: Literal["tag36h11"] = Field("tag36h11", description="AprilTag family (Kalibr prints tag36h11).")
+    tag_family: Literal["tag36h11"] = Field(
+        "tag36h11", description="AprilTag family (Kalibr prints tag36h11)."
+    )
     border_bits: Literal[1, 2] = Field(2, description="Black border width in bits; Kalibr prints 2.")
     code_offset: int = Field(0, ge=0, description="Id of the first tag (Kalibr codeOffset).")
-    margin_m: float = Field(0.02, ge=0, description="White paper beyond the outermost corner squares, metres.")
+    margin_m: float = Field(
+        0.02, ge=0, description="White paper beyond the outermost corner squares, metres."
+    )
 
     _y_up: ClassVar[bool] = True
 
@@ -235,10 +247,20 @@ class AprilGridTarget(_TargetBase):
     @property
     def outline_m(self) -> tuple[float, float, float, float]:
         e = self.gap_m + self.margin_m
-        return -e, -e, self.tag_cols * self.pitch_m + self.margin_m, self.tag_rows * self.pitch_m + self.margin_m
+        return (
+            -e,
+            -e,
+            self.tag_cols * self.pitch_m + self.margin_m,
+            self.tag_rows * self.pitch_m + self.margin_m,
+        )
 
     #: Corner k of a tag as OpenCV reports it, in units of tag_size from the tag's bottom-left corner.
-    CORNER_OFFSETS: ClassVar[tuple[tuple[float, float], ...]] = ((1.0, 0.0), (0.0, 0.0), (0.0, 1.0), (1.0, 1.0))
+    CORNER_OFFSETS: ClassVar[tuple[tuple[float, float], ...]] = (
+        (1.0, 0.0),
+        (0.0, 0.0),
+        (0.0, 1.0),
+        (1.0, 1.0),
+    )
 
     def _compute_geometry(self) -> tuple[I32, F64]:
         index = np.arange(self.n_tags)
@@ -293,8 +315,12 @@ class CharucoTarget(_TargetBase):
     squares_x: int = Field(..., ge=2, description="Number of chessboard squares along x (columns).")
     squares_y: int = Field(..., ge=2, description="Number of chessboard squares along y (rows).")
     square_size_m: float = Field(..., gt=0, description="Edge of a chessboard square, metres.")
-    marker_size_m: float = Field(..., gt=0, description="Edge of an aruco marker (black border included), metres.")
-    dictionary: str = Field(..., description="OpenCV aruco dictionary name, e.g. DICT_4X4_50 or DICT_4X4_1000.")
+    marker_size_m: float = Field(
+        ..., gt=0, description="Edge of an aruco marker (black border included), metres."
+    )
+    dictionary: str = Field(
+        ..., description="OpenCV aruco dictionary name, e.g. DICT_4X4_50 or DICT_4X4_1000."
+    )
     legacy_pattern: bool = Field(
         False,
         description="Layout of OpenCV < 4.6 (differs only with an even number of rows): setLegacyPattern(True).",
@@ -425,7 +451,9 @@ def from_kalibr(data: dict[str, Any]) -> AprilGridTarget:
         )
     unknown = sorted(set(data) - set(_KALIBR_APRILGRID_KEYS) - {"target_type"})
     if unknown:
-        raise TargetError(f"unknown Kalibr aprilgrid keys {unknown}; expected {sorted(_KALIBR_APRILGRID_KEYS)}")
+        raise TargetError(
+            f"unknown Kalibr aprilgrid keys {unknown}; expected {sorted(_KALIBR_APRILGRID_KEYS)}"
+        )
     fields = {_KALIBR_APRILGRID_KEYS[k]: v for k, v in data.items() if k in _KALIBR_APRILGRID_KEYS}
     try:
         return AprilGridTarget.model_validate({"kind": "aprilgrid", **fields})
@@ -447,7 +475,9 @@ def _format_validation(source: str, e: ValidationError, rename: dict[str, str] |
 def parse_target(data: Any, source: str = "<data>") -> AprilGridTarget | CharucoTarget:
     """A target from a mapping: our own format (``kind: ...``) or Kalibr's (``target_type: aprilgrid``)."""
     if not isinstance(data, dict):
-        raise TargetError(f"{source}: a target must be a mapping with a 'kind' field, got {type(data).__name__}")
+        raise TargetError(
+            f"{source}: a target must be a mapping with a 'kind' field, got {type(data).__name__}"
+        )
     if "target_type" in data:
         try:
             return from_kalibr(data)

@@ -27,7 +27,7 @@ def apply_T(T: npt.ArrayLike, points: npt.ArrayLike) -> F64:
     """Applies a transform to points (N, 3)."""
     T = np.asarray(T, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
-    return p @ T[:3, :3].T + T[:3, 3]
+    return np.asarray(p @ T[:3, :3].T + T[:3, 3], dtype=np.float64)
 
 
 def rotation_about(axis: npt.ArrayLike, angle_rad: float) -> F64:
@@ -35,11 +35,16 @@ def rotation_about(axis: npt.ArrayLike, angle_rad: float) -> F64:
     a = np.asarray(axis, dtype=np.float64)
     a = a / np.linalg.norm(a)
     K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + np.sin(angle_rad) * K + (1.0 - np.cos(angle_rad)) * (K @ K)
+    return np.asarray(
+        np.eye(3) + np.sin(angle_rad) * K + (1.0 - np.cos(angle_rad)) * (K @ K), dtype=np.float64
+    )
 
 
 def look_at_T_world_cam(
-    position_m: npt.ArrayLike, target_m: npt.ArrayLike, up: npt.ArrayLike = (0.0, 0.0, 1.0), roll_deg: float = 0.0
+    position_m: npt.ArrayLike,
+    target_m: npt.ArrayLike,
+    up: npt.ArrayLike = (0.0, 0.0, 1.0),
+    roll_deg: float = 0.0,
 ) -> F64:
     """Pose of an OpenCV camera (x right, y down, z forward) at ``position_m`` looking at ``target_m``.
 

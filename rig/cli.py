@@ -60,7 +60,9 @@ def _setup_logging(verbose: bool) -> None:
 
 
 @app.callback()
-def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="debug logging on stderr")] = False) -> None:
+def _main(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="debug logging on stderr")] = False,
+) -> None:
     _setup_logging(verbose)
 
 
@@ -137,7 +139,9 @@ def demo(
     elapsed = time.perf_counter() - t0
     report = {
         "rig": rig.name,
-        "stages": {"render": {"frames": frames, "seconds": round(elapsed, 2), "sheets": [str(s) for s in sheets]}},
+        "stages": {
+            "render": {"frames": frames, "seconds": round(elapsed, 2), "sheets": [str(s) for s in sheets]}
+        },
         "not_yet": ["calibrate", "record", "reconstruct"],
         "objects": [o.name for o in world.objects],
     }
@@ -148,7 +152,7 @@ def demo(
     table = Table(title=f"rig demo: {rig.name}")
     table.add_column("stage")
     table.add_column("result")
-    table.add_row("simulated world", ", ".join(report["objects"]))  # type: ignore[arg-type]
+    table.add_row("simulated world", ", ".join(o.name for o in world.objects))
     table.add_row("render", f"{frames} frame sets x {len(world.cameras)} cameras in {elapsed:.1f} s")
     table.add_row("previews", f"{out / 'preview'}/sheet_*.png")
     table.add_row("ground truth", f"{out / 'preview' / 'gt'}/")

@@ -44,7 +44,9 @@ class Resolution(Frozen):
 class ExposureConfig(Frozen):
     """Colour exposure. Lock it (manual) on every synced camera: auto-exposure skews mid-exposure timestamps."""
 
-    mode: Literal["manual", "auto"] = Field("manual", description="manual (locked, required while synced) or auto")
+    mode: Literal["manual", "auto"] = Field(
+        "manual", description="manual (locked, required while synced) or auto"
+    )
     exposure_us: int = Field(8000, ge=20, le=33000, description="exposure time in microseconds (manual mode)")
     iso: int = Field(400, ge=100, le=1600, description="sensor sensitivity (manual mode)")
 
@@ -54,7 +56,8 @@ class ColourConfig(Frozen):
 
     resolution: Resolution = Field(Resolution(width=1280, height=800), description="colour image size")
     encoding: Literal["mjpeg", "h265"] = Field(
-        "mjpeg", description="on-device encoder: mjpeg (every frame a keyframe) or h265 (smaller, needs decoding)"
+        "mjpeg",
+        description="on-device encoder: mjpeg (every frame a keyframe) or h265 (smaller, needs decoding)",
     )
     jpeg_quality: int = Field(92, ge=1, le=100, description="MJPEG quality (1-100)")
     bitrate_kbps: int = Field(20000, ge=500, le=200000, description="H.265 bitrate in kbit/s")
@@ -64,21 +67,27 @@ class DepthConfig(Frozen):
     """The stereo depth stream, aligned to the colour camera (16-bit millimetres)."""
 
     enabled: bool = Field(True, description="stream depth from the stereo pair")
-    resolution: Resolution = Field(Resolution(width=640, height=400), description="depth image size (aligned to colour)")
-    preset: Literal["default", "fast_accuracy", "fast_density", "accuracy", "density", "high_detail", "robotics", "face"] = (
-        Field("fast_accuracy", description="StereoDepth preset mode (depthai PresetMode, lower case)")
+    resolution: Resolution = Field(
+        Resolution(width=640, height=400), description="depth image size (aligned to colour)"
     )
+    preset: Literal[
+        "default", "fast_accuracy", "fast_density", "accuracy", "density", "high_detail", "robotics", "face"
+    ] = Field("fast_accuracy", description="StereoDepth preset mode (depthai PresetMode, lower case)")
     subpixel: bool = Field(True, description="sub-pixel disparity (finer depth steps at range)")
     subpixel_fraction_bits: int = Field(3, ge=3, le=5, description="sub-pixel fractional bits (3, 4 or 5)")
     lr_check: bool = Field(True, description="left-right consistency check (removes occlusion errors)")
     extended_disparity: bool = Field(False, description="extended disparity (closer minimum depth)")
     min_depth_mm: int = Field(350, ge=50, le=20000, description="depth below this is reported as 0 (invalid)")
-    max_depth_mm: int = Field(8000, ge=100, le=65535, description="depth above this is reported as 0 (invalid)")
+    max_depth_mm: int = Field(
+        8000, ge=100, le=65535, description="depth above this is reported as 0 (invalid)"
+    )
 
     @model_validator(mode="after")
     def _range(self) -> DepthConfig:
         if self.min_depth_mm >= self.max_depth_mm:
-            raise ValueError(f"min_depth_mm ({self.min_depth_mm}) must be below max_depth_mm ({self.max_depth_mm})")
+            raise ValueError(
+                f"min_depth_mm ({self.min_depth_mm}) must be below max_depth_mm ({self.max_depth_mm})"
+            )
         return self
 
 
@@ -86,8 +95,12 @@ SyncRole = Literal["input", "output", "off"]
 
 
 class CameraBase(Frozen):
-    id: str = Field(pattern=CAMERA_ID, description="short camera name used everywhere (lower case, e.g. cam0)")
-    fps: float = Field(30.0, gt=0, le=120, description="frame rate; with hardware sync, the trigger rate rules")
+    id: str = Field(
+        pattern=CAMERA_ID, description="short camera name used everywhere (lower case, e.g. cam0)"
+    )
+    fps: float = Field(
+        30.0, gt=0, le=120, description="frame rate; with hardware sync, the trigger rate rules"
+    )
     colour: ColourConfig = Field(ColourConfig(), description="colour stream settings")
     depth: DepthConfig = Field(DepthConfig(), description="depth stream settings")
     exposure: ExposureConfig = Field(ExposureConfig(), description="colour exposure settings")
@@ -101,8 +114,12 @@ class CameraBase(Frozen):
 class PoseConfig(Frozen):
     """Where a simulated camera stands: position, the point it looks at, roll about its optical axis."""
 
-    position_m: tuple[float, float, float] = Field(description="camera centre in the world frame (metres, z up)")
-    look_at_m: tuple[float, float, float] = Field((0.0, 0.0, 1.0), description="point the optical axis goes through")
+    position_m: tuple[float, float, float] = Field(
+        description="camera centre in the world frame (metres, z up)"
+    )
+    look_at_m: tuple[float, float, float] = Field(
+        (0.0, 0.0, 1.0), description="point the optical axis goes through"
+    )
     roll_deg: float = Field(0.0, ge=-180, le=180, description="roll about the optical axis (90 = portrait)")
 
 
@@ -113,7 +130,9 @@ class LensConfig(Frozen):
     distortion: tuple[float, float, float, float, float] = Field(
         (-0.08, 0.02, 0.0005, -0.0003, 0.0), description="OpenCV radtan coefficients k1 k2 p1 p2 k3"
     )
-    principal_offset_px: tuple[float, float] = Field((0.0, 0.0), description="principal point offset from centre")
+    principal_offset_px: tuple[float, float] = Field(
+        (0.0, 0.0), description="principal point offset from centre"
+    )
 
 
 class StereoNoiseConfig(Frozen):
@@ -123,7 +142,9 @@ class StereoNoiseConfig(Frozen):
     stereo_hfov_deg: float = Field(72.0, gt=10, lt=150, description="stereo imager horizontal field of view")
     disparity_sigma_px: float = Field(0.06, ge=0.0, le=2.0, description="disparity noise, 1 sigma, pixels")
     edge_hole_prob: float = Field(0.35, ge=0, le=1, description="share of depth-edge pixels lost")
-    edge_flying_prob: float = Field(0.35, ge=0, le=1, description="share of depth-edge pixels flying between surfaces")
+    edge_flying_prob: float = Field(
+        0.35, ge=0, le=1, description="share of depth-edge pixels flying between surfaces"
+    )
     random_hole_prob: float = Field(0.002, ge=0, le=1, description="share of other pixels lost at random")
 
 
@@ -142,10 +163,13 @@ class OakCameraConfig(CameraBase):
 
     kind: Literal["oak"] = Field("oak", description="camera backend")
     device_id: str = Field(
-        min_length=1, description="device MXID (USB) or IP address (PoE); `rig devices` lists what is attached"
+        min_length=1,
+        description="device MXID (USB) or IP address (PoE); `rig devices` lists what is attached",
     )
     connection: Literal["auto", "usb", "poe"] = Field("auto", description="how the device is reached")
-    colour_socket: Literal["CAM_A", "CAM_B", "CAM_C", "CAM_D"] = Field("CAM_A", description="colour sensor socket")
+    colour_socket: Literal["CAM_A", "CAM_B", "CAM_C", "CAM_D"] = Field(
+        "CAM_A", description="colour sensor socket"
+    )
 
 
 CameraConfig = Annotated[SimCameraConfig | OakCameraConfig, Field(discriminator="kind")]
@@ -160,13 +184,18 @@ class TriggerBoxConfig(Frozen):
     rate_hz: float = Field(30.0, gt=0, le=120, description="trigger pulse rate")
     pulse_width_us: int = Field(1000, ge=10, le=10000, description="pulse width")
     on_loss: Literal["fallback_software", "stop"] = Field(
-        "fallback_software", description="when the box is lost: fall back to software sync (with an alarm) or stop"
+        "fallback_software",
+        description="when the box is lost: fall back to software sync (with an alarm) or stop",
     )
 
 
 class StorageConfig(Frozen):
-    takes_dir: Path = Field(Path("takes"), description="folder for takes (relative to the daemon's working dir)")
-    min_free_gb: float = Field(5.0, ge=0, description="stop a take cleanly before free space falls below this")
+    takes_dir: Path = Field(
+        Path("takes"), description="folder for takes (relative to the daemon's working dir)"
+    )
+    min_free_gb: float = Field(
+        5.0, ge=0, description="stop a take cleanly before free space falls below this"
+    )
 
 
 class DaemonConfig(Frozen):
@@ -177,8 +206,12 @@ class DaemonConfig(Frozen):
 class StageConfig(Frozen):
     """The simulated studio: floor and backdrop."""
 
-    floor_size_m: float = Field(10.0, gt=1, le=60, description="side of the square floor (cover the backdrop)")
-    backdrop_radius_m: float = Field(4.5, gt=1, le=50, description="radius of the cylindrical backdrop (0 = none)")
+    floor_size_m: float = Field(
+        10.0, gt=1, le=60, description="side of the square floor (cover the backdrop)"
+    )
+    backdrop_radius_m: float = Field(
+        4.5, gt=1, le=50, description="radius of the cylindrical backdrop (0 = none)"
+    )
     backdrop_height_m: float = Field(3.0, gt=0.5, le=20, description="backdrop height")
     lighting_ambient: float = Field(0.35, ge=0, le=2, description="ambient light level")
 
@@ -195,8 +228,12 @@ class RigConfig(Frozen):
 
     name: str = Field(min_length=1, description="rig name shown to the operator")
     description: str = Field("", description="free text")
-    cameras: list[CameraConfig] = Field(min_length=1, max_length=32, description="the cameras (2 to 16 typical)")
-    trigger_box: TriggerBoxConfig | None = Field(None, description="hardware trigger box; omit for software sync")
+    cameras: list[CameraConfig] = Field(
+        min_length=1, max_length=32, description="the cameras (2 to 16 typical)"
+    )
+    trigger_box: TriggerBoxConfig | None = Field(
+        None, description="hardware trigger box; omit for software sync"
+    )
     storage: StorageConfig = Field(StorageConfig(), description="take storage")
     daemon: DaemonConfig = Field(DaemonConfig(), description="daemon API address")
     sim: SimWorldConfig = Field(SimWorldConfig(), description="the simulated world (used by sim cameras)")
@@ -233,7 +270,9 @@ class RigConfig(Frozen):
         for cam in self.cameras:
             if cam.id == camera_id:
                 return cam
-        raise KeyError(f"no camera '{camera_id}' in rig {self.name}; cameras: {', '.join(c.id for c in self.cameras)}")
+        raise KeyError(
+            f"no camera '{camera_id}' in rig {self.name}; cameras: {', '.join(c.id for c in self.cameras)}"
+        )
 
 
 def load_rig_config(path: str | Path) -> RigConfig:

@@ -57,7 +57,9 @@ def _error(path: Path) -> str:
 
 
 def test_typo_in_field_names_file_field_and_suggestion(tmp_path: Path) -> None:
-    p = _write(tmp_path, "name: x\ncameras:\n  - {id: cam0, kind: sim, fsp: 30, pose: {position_m: [0, -2, 1]}}\n")
+    p = _write(
+        tmp_path, "name: x\ncameras:\n  - {id: cam0, kind: sim, fsp: 30, pose: {position_m: [0, -2, 1]}}\n"
+    )
     msg = _error(p)
     assert str(p) in msg
     assert "cameras[0].fsp" in msg
@@ -107,16 +109,27 @@ def test_resolution_text_form() -> None:
     rig = RigConfig.model_validate(
         {
             "name": "x",
-            "cameras": [{"id": "c", "kind": "sim", "pose": {"position_m": [0, -2, 1]}, "colour": {"resolution": "640x480"}}],
+            "cameras": [
+                {
+                    "id": "c",
+                    "kind": "sim",
+                    "pose": {"position_m": [0, -2, 1]},
+                    "colour": {"resolution": "640x480"},
+                }
+            ],
         }
     )
     assert rig.cameras[0].colour.resolution.width == 640
 
 
 def test_cli_reports_error_without_traceback(tmp_path: Path) -> None:
-    p = _write(tmp_path, "name: x\ncameras:\n  - {id: cam0, kind: sim, fsp: 30, pose: {position_m: [0, -2, 1]}}\n")
+    p = _write(
+        tmp_path, "name: x\ncameras:\n  - {id: cam0, kind: sim, fsp: 30, pose: {position_m: [0, -2, 1]}}\n"
+    )
     rig = Path(sys.executable).parent / "rig"
-    proc = subprocess.run([str(rig), "sim", "preview", "--config", str(p)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [str(rig), "sim", "preview", "--config", str(p)], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 2
     assert "did you mean 'fps'" in proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout

@@ -108,7 +108,9 @@ class ClockConfig(BaseModel):
         description="1-sigma error of each host time-sync estimate, microseconds (OAK: < 200 us USB, < 500 us PoE).",
     )
     sync_period_s: float = Field(
-        default=5.0, gt=0.0, description="How often the host re-estimates the device clock offset, seconds (depthai: 5 s)."
+        default=5.0,
+        gt=0.0,
+        description="How often the host re-estimates the device clock offset, seconds (depthai: 5 s).",
     )
 
 
@@ -122,12 +124,19 @@ class LinkConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    latency_ms: float = Field(default=15.0, ge=0.0, description="Minimum latency after the end of readout, ms.")
+    latency_ms: float = Field(
+        default=15.0, ge=0.0, description="Minimum latency after the end of readout, ms."
+    )
     jitter_ms: float = Field(
-        default=0.7, ge=0.0, description="Scale of the half-normal latency jitter added on top, ms (capped at 4x)."
+        default=0.7,
+        ge=0.0,
+        description="Scale of the half-normal latency jitter added on top, ms (capped at 4x).",
     )
     spike_probability: float = Field(
-        default=0.002, ge=0.0, le=1.0, description="Chance per frame of a latency spike (host scheduling, USB)."
+        default=0.002,
+        ge=0.0,
+        le=1.0,
+        description="Chance per frame of a latency spike (host scheduling, USB).",
     )
     spike_min_ms: float = Field(default=20.0, ge=0.0, description="Smallest extra latency of a spike, ms.")
     spike_max_ms: float = Field(default=80.0, ge=0.0, description="Largest extra latency of a spike, ms.")
@@ -172,7 +181,9 @@ class _Oscillator:
 
     def _extend(self, t_max: float, ticks_max: float) -> tuple[F64, F64, F64]:
         if np.isnan(t_max) or np.isnan(ticks_max) or t_max == np.inf or ticks_max == np.inf:
-            raise ValueError(f"clock queried at a non-finite time ({t_max}, {ticks_max}): pass finite seconds")
+            raise ValueError(
+                f"clock queried at a non-finite time ({t_max}, {ticks_max}): pass finite seconds"
+            )
         with self._lock:
             while self._t.size == 0 or self._t[-1] < t_max or self._t[-1] + self._e[-1] < ticks_max:
                 n0 = self._t.size
@@ -254,7 +265,9 @@ class DeviceClock:
     def to_device(self, t_true_s: npt.ArrayLike) -> F64:
         """Device clock readings at true times (any shape)."""
         t = np.asarray(t_true_s, dtype=np.float64)
-        out: F64 = (self.oscillator.ticks(t.ravel()) - self._tick0() + self.reading_at_epoch_s).reshape(t.shape)
+        out: F64 = (self.oscillator.ticks(t.ravel()) - self._tick0() + self.reading_at_epoch_s).reshape(
+            t.shape
+        )
         return out
 
     def to_true(self, t_device_s: npt.ArrayLike) -> F64:
@@ -294,7 +307,13 @@ class HostClockSync:
     def from_config(
         cls, clock: DeviceClock, config: ClockConfig, start_true_s: float, seed: int, session: int
     ) -> HostClockSync:
-        return cls(clock, start_true_s, config.sync_period_s, config.sync_error_us * 1e-6, (seed, Stream.SYNC, session))
+        return cls(
+            clock,
+            start_true_s,
+            config.sync_period_s,
+            config.sync_error_us * 1e-6,
+            (seed, Stream.SYNC, session),
+        )
 
     def estimate_index(self, t_true_s: npt.ArrayLike) -> I64:
         """Index of the sync estimate in force at true times (0 before the first re-estimate)."""
@@ -333,7 +352,9 @@ class HostLink:
         """Latency after end of readout of frames ``sequence`` of pipeline session ``session``, seconds."""
         c = self.config
         seq = np.asarray(sequence, dtype=np.int64)
-        jitter = np.minimum(np.abs(keyed_normal((self.seed, Stream.LATENCY, session), seq)), 4.0) * c.jitter_ms
+        jitter = (
+            np.minimum(np.abs(keyed_normal((self.seed, Stream.LATENCY, session), seq)), 4.0) * c.jitter_ms
+        )
         spike = keyed_uniform((self.seed, Stream.SPIKE, session), seq) < c.spike_probability
         size = c.spike_min_ms + (c.spike_max_ms - c.spike_min_ms) * keyed_uniform(
             (self.seed, Stream.SPIKE_SIZE, session), seq

@@ -51,7 +51,10 @@ class FaultConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     drop_rate: float = Field(
-        default=0.0, ge=0.0, lt=1.0, description="Chance that any one frame is dropped on the device (0: none)."
+        default=0.0,
+        ge=0.0,
+        lt=1.0,
+        description="Chance that any one frame is dropped on the device (0: none).",
     )
     drop_sequences: tuple[int, ...] = Field(
         default=(), description="Sequence numbers that are always dropped (in every pipeline session)."
@@ -67,7 +70,9 @@ class FaultConfig(BaseModel):
         "during it arrive in a burst and the older ones are lost.",
     )
     device_queue_frames: int = Field(
-        default=4, ge=0, description="Frames the device's bounded, non-blocking output queue holds during a stall."
+        default=4,
+        ge=0,
+        description="Frames the device's bounded, non-blocking output queue holds during a stall.",
     )
 
 
@@ -193,7 +198,9 @@ class FaultSchedule:
 
     def _inject(self, windows: list[Window], at_s: float, duration_s: float) -> None:
         if not duration_s > 0.0 or not math.isfinite(at_s) or not math.isfinite(duration_s):
-            raise ValueError(f"a fault needs a finite start and a duration > 0 s, got at {at_s}, for {duration_s}")
+            raise ValueError(
+                f"a fault needs a finite start and a duration > 0 s, got at {at_s}, for {duration_s}"
+            )
         with self._lock:
             windows.append(Window(float(at_s), float(at_s + duration_s)))
             self._plan = None

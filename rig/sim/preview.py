@@ -41,9 +41,14 @@ def contact_sheet(frames: Mapping[str, SensorFrame], columns: int = 2) -> U8:
     """All cameras of one instant: colour and depth side by side, two cameras per row."""
     tiles = []
     for cam_id, f in frames.items():
-        colour = cv2.resize(f.colour_bgr, (TILE_W, TILE_H), interpolation=cv2.INTER_AREA)
+        colour = np.asarray(
+            cv2.resize(f.colour_bgr, (TILE_W, TILE_H), interpolation=cv2.INTER_AREA), np.uint8
+        )
         if f.depth_mm is not None:
-            depth = cv2.resize(colourise_depth(f.depth_mm), (TILE_W, TILE_H), interpolation=cv2.INTER_NEAREST)
+            depth = np.asarray(
+                cv2.resize(colourise_depth(f.depth_mm), (TILE_W, TILE_H), interpolation=cv2.INTER_NEAREST),
+                np.uint8,
+            )
         else:
             depth = np.zeros_like(colour)
         tiles.append(np.hstack([_label(colour, f"{cam_id} colour"), _label(depth, f"{cam_id} depth")]))
@@ -135,7 +140,7 @@ def write_preview(
             raise OSError(f"could not write {sheet}")
         sheets.append(sheet)
         if truth.subject_meshes:
-            o3d.io.write_triangle_mesh(str(gt_dir / f"subject_{i:04d}.ply"), merged_mesh(truth.subject_meshes))
+            o3d.io.write_triangle_mesh(gt_dir / f"subject_{i:04d}.ply", merged_mesh(truth.subject_meshes))
         write_json_atomic(gt_dir / f"frame_{i:04d}.json", truth_dict(truth, i))
         if callable(on_frame):
             on_frame(i)

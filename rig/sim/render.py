@@ -12,6 +12,7 @@ import functools
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -46,10 +47,15 @@ class RenderedView:
     names: tuple[str, ...]
 
 
+def _tensor(array: np.ndarray) -> Any:
+    """numpy -> Open3D tensor (Open3D's bundled stubs demand dtype and device arguments the runtime does not)."""
+    return o3d.core.Tensor(array)  # type: ignore[call-overload]
+
+
 @functools.lru_cache(maxsize=64)
 def camera_rays(camera: PinholeRadtan) -> F32:
     """Unit-z ray directions (H, W, 3) through every distorted pixel centre, cached per camera model."""
-    return camera.pixel_rays().astype(np.float32)
+    return np.asarray(camera.pixel_rays(), dtype=np.float32)
 
 
 def _vertex_normals(vertices: F32, triangles: npt.NDArray[np.int32]) -> F32:
@@ -59,7 +65,7 @@ def _vertex_normals(vertices: F32, triangles: npt.NDArray[np.int32]) -> F32:
     for k in range(3):
         np.add.at(normals, triangles[:, k], face_n)
     norm = np.linalg.norm(normals, axis=1, keepdims=True)
-    return (normals / np.maximum(norm, 1e-12)).astype(np.float32)
+    return np.asarray(normals / np.maximum(norm, 1e-12), dtype=np.float32)
 
 
 def _sample_grid(field: F32, uv: F64) -> F32:
@@ -90,11 +96,13 @@ class SceneSnapshot:
         self._normals: list[F32] = []
         for index, mesh in enumerate(self.meshes):
             gid = self._scene.add_triangles(
-                o3d.core.Tensor(np.ascontiguousarray(mesh.vertices_m, dtype=np.float32)),
-                o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
+                _tensor(np.ascontiguousarray(mesh.vertices_m, dtype=np.float32)),
+                _tensor(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
             )
             self._geometry_to_mesh[int(gid)] = index
-            normals = _vertex_normals(mesh.vertices_m, mesh.triangles) if mesh.is_subject else mesh.vertices_m[:0]
+            normals = (
+                _vertex_normals(mesh.vertices_m, mesh.triangles) if mesh.is_subject else mesh.vertices_m[:0]
+            )
             self._normals.append(normals)
         # geometry ids are small consecutive integers; a lookup table maps them to mesh indices
         size = max(self._geometry_to_mesh, default=0) + 2
@@ -107,7 +115,7 @@ class SceneSnapshot:
     def cast(self, origins: F32, directions: F32) -> dict[str, np.ndarray]:
         """Casts rays (K, 3) and returns hit distance t (in units of the direction length), mesh index, triangle, uv."""
         rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
-        ans = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+        ans = self._scene.cast_rays(_tensor(rays), nthreads=0)
         t = ans["t_hit"].numpy()
         gid = ans["geometry_ids"].numpy().astype(np.int64)
         gid = np.where(np.isfinite(t), gid, len(self._gid_lut) - 1)
@@ -125,7 +133,7 @@ class SceneSnapshot:
         length = np.linalg.norm(d, axis=1)
         unit = d / np.maximum(length, 1e-9)[:, None]
         rays = np.concatenate([origins, unit], axis=1).astype(np.float32)
-        ans = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+        ans = self._scene.cast_rays(_tensor(rays), nthreads=0)
         t = ans["t_hit"].numpy()
         return np.asarray(t < length - eps_m)
 

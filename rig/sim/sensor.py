@@ -56,7 +56,9 @@ class ColourSensorModel:
             # electrons collected scale with exposure (ISO is analogue gain after collection)
             electrons_full = self.full_well_e * (100.0 / self.iso)
             e = signal * electrons_full
-            noisy = e + rng.standard_normal(e.shape, dtype=np.float32) * np.sqrt(e + np.float32(self.read_noise_e**2))
+            noisy = e + rng.standard_normal(e.shape, dtype=np.float32) * np.sqrt(
+                e + np.float32(self.read_noise_e**2)
+            )
             signal = noisy / electrons_full
         codes = (np.clip(signal, 0.0, 1.0) * (_LUT_SIZE - 1) + 0.5).astype(np.uint16)
         return np.ascontiguousarray(_SRGB_LUT[codes[..., ::-1]])

@@ -47,7 +47,9 @@ class Backdrop:
 
     name = "backdrop"
 
-    def __init__(self, radius_m: float = 4.5, height_m: float = 3.0, segments: int = 96, seed: int = 0) -> None:
+    def __init__(
+        self, radius_m: float = 4.5, height_m: float = 3.0, segments: int = 96, seed: int = 0
+    ) -> None:
         theta = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
         ring = np.stack([radius_m * np.cos(theta), radius_m * np.sin(theta)], axis=1)
         bottom = np.concatenate([ring, np.zeros((segments, 1))], axis=1)

@@ -45,14 +45,18 @@ class TimingConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    fps: float = Field(default=30.0, gt=0.0, description="Nominal free-running frame rate, on the device clock.")
+    fps: float = Field(
+        default=30.0, gt=0.0, description="Nominal free-running frame rate, on the device clock."
+    )
     frame_period_error_ppm: float = Field(
         default=0.0,
         description="The sensor's real frame period differs from 1/fps by this much (PLL/line-length "
         "quantisation), ppm. ~400 ppm reproduces the one-frame slip per ~80 s seen on free-running depthai streams.",
     )
     exposure_us: float = Field(
-        default=8000.0, gt=0.0, description="Exposure time, microseconds (locked: no auto-exposure while recording)."
+        default=8000.0,
+        gt=0.0,
+        description="Exposure time, microseconds (locked: no auto-exposure while recording).",
     )
     readout_ms: float = Field(
         default=13.0,
@@ -65,8 +69,10 @@ class TimingConfig(BaseModel):
         default=50.0, ge=0.0, description="Delay from an FSYNC pulse to the start of exposure, microseconds."
     )
     trigger_jitter_us: float = Field(
-        default=2.0, ge=0.0, description="1-sigma jitter of that delay, microseconds, clipped at 2.5 sigma (2 us keeps any two "
-        "FSYNC'd sensors within 10 us, as OAKs are)."
+        default=2.0,
+        ge=0.0,
+        description="1-sigma jitter of that delay, microseconds, clipped at 2.5 sigma (2 us keeps any two "
+        "FSYNC'd sensors within 10 us, as OAKs are).",
     )
     timestamp_offset: ExposureOffset = Field(
         default="end",
@@ -172,7 +178,9 @@ class FrameTimings:
             return parts[0]
         return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)})
 
-    def select(self, which: npt.NDArray[np.bool_] | npt.NDArray[np.intp] | npt.NDArray[np.int64]) -> FrameTimings:
+    def select(
+        self, which: npt.NDArray[np.bool_] | npt.NDArray[np.intp] | npt.NDArray[np.int64]
+    ) -> FrameTimings:
         """The frames picked by a boolean mask or an index array."""
         return FrameTimings(**{f.name: getattr(self, f.name)[which] for f in fields(self)})
 
@@ -333,7 +341,9 @@ def frame_timings(
     return FrameTimings(
         session=np.full(n, session, dtype=np.int64),
         sequence=sequence.astype(np.int64, copy=False),
-        trigger_index=np.full(n, -1, dtype=np.int64) if trigger_index is None else trigger_index.astype(np.int64),
+        trigger_index=np.full(n, -1, dtype=np.int64)
+        if trigger_index is None
+        else trigger_index.astype(np.int64),
         t_trigger_s=np.full(n, np.nan) if t_trigger_s is None else t_trigger_s.astype(np.float64),
         t_exposure_start_s=t0,
         t_exposure_mid_s=t_mid,

@@ -170,7 +170,9 @@ class World:
         for cam in self.cameras:
             if cam.camera_id == camera_id:
                 return cam
-        raise KeyError(f"no simulated camera '{camera_id}'; cameras: {', '.join(c.camera_id for c in self.cameras)}")
+        raise KeyError(
+            f"no simulated camera '{camera_id}'; cameras: {', '.join(c.camera_id for c in self.cameras)}"
+        )
 
     def meshes_at(self, t_s: float) -> list[MeshFrame]:
         out: list[MeshFrame] = []
@@ -201,11 +203,17 @@ class World:
         snapshot = SceneSnapshot(meshes, self.lighting)
         blur_snapshots: list[SceneSnapshot] = []
         if self.motion_blur_samples > 1:
-            span = exposure_s if exposure_s is not None else max(h.colour_sensor.exposure_us for h in heads) * 1e-6
+            span = (
+                exposure_s
+                if exposure_s is not None
+                else max(h.colour_sensor.exposure_us for h in heads) * 1e-6
+            )
             offsets = (np.arange(self.motion_blur_samples) + 0.5) / self.motion_blur_samples - 0.5
             blur_snapshots = [SceneSnapshot(self.meshes_at(t_s + o * span), self.lighting) for o in offsets]
         subject_ids = np.array([m.is_subject for m in meshes] + [False], dtype=bool)
-        frames = {h.camera_id: self._render_head(h, t_s, snapshot, blur_snapshots, subject_ids) for h in heads}
+        frames = {
+            h.camera_id: self._render_head(h, t_s, snapshot, blur_snapshots, subject_ids) for h in heads
+        }
         return frames, self.truth_at(t_s, meshes)
 
     def _render_head(
@@ -220,7 +228,9 @@ class World:
         view = snapshot.render(head.colour_camera, head.T_world_cam)
         rgb = view.rgb
         if blur_snapshots:
-            rgb = np.mean([s.render(head.colour_camera, head.T_world_cam).rgb for s in blur_snapshots], axis=0)
+            rgb = np.mean(
+                [s.render(head.colour_camera, head.T_world_cam).rgb for s in blur_snapshots], axis=0
+            )
         colour = head.colour_sensor.capture(rgb, rng)
         depth_mm = z_true = None
         if head.depth_sensor is not None:

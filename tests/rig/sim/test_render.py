@@ -14,8 +14,12 @@ CAM = PinholeRadtan.from_fov(640, 400, 80.0, (-0.1, 0.02, 0.001, -0.0005, 0.0))
 
 
 def _plane(z_world: float = 0.0, half: float = 5.0) -> MeshFrame:
-    v = np.array([[-half, -half, z_world], [half, -half, z_world], [half, half, z_world], [-half, half, z_world]])
-    return MeshFrame("plane", v.astype(np.float32), np.array([[0, 1, 2], [0, 2, 3]], np.int32), constant_albedo((0.5,) * 3))
+    v = np.array(
+        [[-half, -half, z_world], [half, -half, z_world], [half, half, z_world], [-half, half, z_world]]
+    )
+    return MeshFrame(
+        "plane", v.astype(np.float32), np.array([[0, 1, 2], [0, 2, 3]], np.int32), constant_albedo((0.5,) * 3)
+    )
 
 
 def _sphere(radius: float, centre: tuple[float, float, float]) -> MeshFrame:
