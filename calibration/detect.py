@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import numpy.typing as npt
+from scipy import ndimage
 
 from calibration.errors import CalibrationError
 from calibration.targets import AprilGridTarget, CharucoTarget, aruco_dictionary
@@ -83,11 +84,76 @@ def to_grey_u8(image: npt.ArrayLike) -> npt.NDArray[np.uint8]:
     return np.ascontiguousarray(grey)
 
 
+def _edge_line_corners(
+    grey: npt.NDArray[np.uint8], quads: F64, depth_fraction: float, samples: int = 16
+) -> F64:
+    """Tag corners (T, 4, 2) as intersections of lines fitted to each tag's four outer edges.
+
+    On a Kalibr grid each tag corner touches a corner square, so the thresholded tag merges with its corner
+    squares and aruco's corners land 1-3 px off. The middle half of every edge is clean (black border inside,
+    white gap outside): the edge is located there on profiles across it (the first falling step, moving
+    inwards) and a line is fitted robustly.
+    ``depth_fraction`` of the shortest tag edge bounds the profiles, to stay within the border and the gap.
+    """
+    n_tags = quads.shape[0]
+    p0, p1 = quads, np.roll(quads, -1, axis=1)  # edge k runs from corner k to corner k + 1
+    length = np.linalg.norm(p1 - p0, axis=2)  # (T, 4)
+    tangent = (p1 - p0) / np.maximum(length, 1e-9)[..., None]
+    normal = np.stack([-tangent[..., 1], tangent[..., 0]], axis=-1)
+    reach = np.clip(depth_fraction * length.min(axis=1), 2.0, 30.0)  # (T,) half-length of a profile, px
+    k = 33
+    s = np.linspace(-1.0, 1.0, k)[None, None, None, :] * reach[:, None, None, None]  # (T, 1, 1, K)
+    f = np.linspace(0.25, 0.75, samples)
+    base = p0[:, :, None, :] + f[None, None, :, None] * (p1 - p0)[:, :, None, :]  # (T, 4, M, 2)
+    pts = base[..., None, :] + s[..., None] * normal[:, :, None, None, :]  # (T, 4, M, K, 2)
+    flat = pts.reshape(-1, 2)
+    profile = ndimage.map_coordinates(
+        grey.astype(np.float32), [flat[:, 1], flat[:, 0]], order=1, mode="nearest"
+    )
+    # Moving inwards (the normal points into the tag), the paper-to-ink step is the first strong falling edge:
+    # the neighbour tag across the gap rises, and the tag's own data bits only fall deeper inside.
+    fall = np.maximum(-np.diff(profile.reshape(n_tags, 4, samples, k), axis=-1), 0.0)  # (T, 4, M, K - 1)
+    mid = np.broadcast_to(0.5 * (s[..., 1:] + s[..., :-1]), fall.shape)
+    strong = fall >= 0.5 * fall.max(axis=-1, keepdims=True)
+    first = np.take_along_axis(mid, strong.argmax(axis=-1)[..., None], axis=-1)
+    rising_side = (mid >= first - 0.01) & (mid <= first + 1.5)
+    peak = np.take_along_axis(mid, np.where(rising_side, fall, -1.0).argmax(axis=-1)[..., None], axis=-1)
+    weight = np.where(np.abs(mid - peak) <= 1.5, fall, 0.0) ** 2
+    offset = (weight * mid).sum(axis=-1) / np.maximum(weight.sum(axis=-1), 1e-9)  # (T, 4, M)
+    edge_pts = base + offset[..., None] * normal[:, :, None, :]  # (T, 4, M, 2)
+    # robust line fit: fit, drop points off the line (a stray bit, a glint), fit again
+    inlier = np.ones(edge_pts.shape[:3], dtype=bool)
+    for _ in range(2):
+        w = inlier[..., None].astype(np.float64)
+        centre = (edge_pts * w).sum(axis=2) / np.maximum(w.sum(axis=2), 1.0)  # (T, 4, 2)
+        spread = (edge_pts - centre[:, :, None, :]) * w
+        _ev, v = np.linalg.eigh(np.einsum("temi,temj->teij", spread, spread))
+        direction = v[..., :, 1]  # principal direction of each edge
+        perp = np.stack([-direction[..., 1], direction[..., 0]], axis=-1)
+        resid = np.abs(np.einsum("temi,tei->tem", edge_pts - centre[:, :, None, :], perp))
+        scale = np.nanmedian(np.where(inlier, resid, np.nan), axis=2, keepdims=True)  # >= half are inliers
+        inlier = resid <= np.maximum(0.3, 3.0 * scale)
+    # corner k is where edge k - 1 meets edge k
+    c1, d1 = np.roll(centre, 1, axis=1), np.roll(direction, 1, axis=1)
+    cross_d = d1[..., 0] * direction[..., 1] - d1[..., 1] * direction[..., 0]
+    diff = centre - c1
+    a = (diff[..., 0] * direction[..., 1] - diff[..., 1] * direction[..., 0]) / np.where(
+        np.abs(cross_d) > 1e-6, cross_d, np.nan
+    )
+    out = c1 + a[..., None] * d1
+    bad = ~np.isfinite(out).all(axis=-1) | (
+        np.linalg.norm(out - quads, axis=-1) > 0.25 * length.min(axis=1)[:, None]
+    )
+    out[bad] = quads[bad]
+    return np.asarray(out, dtype=np.float64)
+
+
 class AprilGridDetector:
     """Detects a Kalibr AprilGrid: aruco tag36h11 with the grid's border bits, then corner refinement.
 
-    Each tag corner is an X junction with one of Kalibr's corner squares, so ``cornerSubPix`` converges on it;
-    its window is sized per tag to stay inside the tag's black border.
+    Refinement: edge lines fitted to every tag (see ``_edge_line_corners``) give corners to a few tenths of a
+    pixel; each is then an X junction with one of Kalibr's corner squares, which ``cornerSubPix`` polishes in
+    a window sized per tag to stay inside the tag's black border and the white gap.
     """
 
     def __init__(self, target: AprilGridTarget) -> None:
@@ -99,8 +165,10 @@ class AprilGridDetector:
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(target.dictionary), params)
         n_bits = int(aruco_dictionary(target.dictionary).markerSize) + 2 * target.border_bits
-        # half-window as a fraction of the tag edge: 70 % of the border depth or of the corner square
-        self._window_fraction = 0.7 * min(target.border_bits / n_bits, target.tag_spacing)
+        # 60 % of the border depth or of the gap, as a fraction of the tag edge
+        self._clear_fraction = 0.6 * min(target.border_bits / n_bits, target.tag_spacing)
+        # edge profiles reach as deep as the border and as far as the gap: aruco's corners can be that far off
+        self._reach_fraction = min(target.border_bits / n_bits, target.tag_spacing)
 
     def detect(self, image: npt.ArrayLike, *, refine: bool = True) -> TargetDetection:
         grey = to_grey_u8(image)
@@ -119,30 +187,40 @@ class AprilGridDetector:
         tag_ids, quads = tag_ids[keep], quads[keep]
         if tag_ids.size == 0:
             return TargetDetection.none(ids.ravel())
+        inside = np.ones(quads.shape[:2], dtype=bool)
         if refine:
-            quads = self._refine(grey, quads)
-        corner_ids = (tag_ids[:, None] * 4 + np.arange(4)[None, :]).ravel()
-        pts = quads.reshape(-1, 2)
+            quads, inside = self._refine(grey, quads)
+        corner_ids = (tag_ids[:, None] * 4 + np.arange(4)[None, :])[inside]
+        pts = quads[inside]
         order = np.argsort(corner_ids, kind="stable")
         corner_ids = corner_ids[order].astype(np.int32)
         return TargetDetection(
             corner_ids, pts[order], self.target.board_points(corner_ids), tag_ids.astype(np.int32)
         )
 
-    def _refine(self, grey: npt.NDArray[np.uint8], quads: F64) -> F64:
+    def _refine(self, grey: npt.NDArray[np.uint8], quads: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
+        """Refined corners (T, 4, 2) and which of them lie inside the image (T, 4) (the others are dropped)."""
+        start = _edge_line_corners(grey, quads, self._reach_fraction)
+        h, w_img = grey.shape
         edges = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=2)  # (T, 4)
-        half = np.clip(np.round(self._window_fraction * edges.min(axis=1)), 2, 25).astype(np.int64)
-        out = quads.copy()
+        half = np.clip(np.round(self._clear_fraction * edges.min(axis=1)), 2, 25).astype(np.int64)
+        half_c = np.broadcast_to(half[:, None], start.shape[:2])
+        x, y = start[..., 0], start[..., 1]
+        inside = (x >= 0) & (y >= 0) & (x <= w_img - 1) & (y <= h - 1)
+        room = (x >= half_c) & (y >= half_c) & (x <= w_img - 1 - half_c) & (y <= h - 1 - half_c)
+        out = start.copy()
         for w in np.unique(half):
-            sel = np.flatnonzero(half == w)
-            pts = quads[sel].reshape(-1, 1, 2).astype(np.float32)
+            sel = room & (half_c == w)
+            if not sel.any():
+                continue
+            pts = start[sel].reshape(-1, 1, 2).astype(np.float32)
             refined = cv2.cornerSubPix(grey, pts, (int(w), int(w)), (-1, -1), _SUBPIX_CRITERIA)
-            refined = refined.reshape(-1, 4, 2).astype(np.float64)
-            # a corner that wandered off (occlusion, glare) keeps its aruco estimate
-            moved = np.linalg.norm(refined - quads[sel], axis=2) > w
-            refined[moved] = quads[sel][moved]
+            refined = refined.reshape(-1, 2).astype(np.float64)
+            # a corner that wandered off (occlusion, glare) keeps its edge-line estimate
+            moved = np.linalg.norm(refined - start[sel], axis=1) > 0.5 * w + 0.5
+            refined[moved] = start[sel][moved]
             out[sel] = refined
-        return out
+        return out, inside
 
 
 class CharucoDetector:
@@ -193,5 +271,9 @@ def make_detector(target: AprilGridTarget | CharucoTarget) -> TargetDetector:
 def detect_target(
     target: AprilGridTarget | CharucoTarget, image: npt.ArrayLike, *, refine: bool = True
 ) -> TargetDetection:
-    """Finds ``target`` in an 8-bit grey or BGR image; an empty detection when it is not seen."""
+    """Finds ``target`` in an 8-bit grey or BGR image; an empty detection when it is not seen.
+
+    ``refine=False`` keeps aruco's raw tag corners (AprilGrid only, 1-3 px off on Kalibr grids: for debugging);
+    ChArUco corners are always refined, by OpenCV.
+    """
     return make_detector(target).detect(image, refine=refine)

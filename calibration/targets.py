@@ -25,6 +25,7 @@ board frame, so a simulator can orient either kind the same way.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -74,6 +75,24 @@ def _marker_cells(dictionary: str, ids: npt.ArrayLike, border_bits: int) -> npt.
     return np.asarray(cells, dtype=bool).reshape(-1, n, n)
 
 
+_MEMO: dict[tuple[Any, str], object] = {}
+
+
+def _memo(target: BaseModel, name: str, compute: Callable[[], object]) -> object:
+    """Derived arrays of a target, computed once per distinct target.
+
+    Kept outside the model: pydantic compares models through their ``__dict__``, where arrays cannot be
+    compared, and frozen targets are hashable by value, so equal targets share their arrays.
+    """
+    key = (target, name)
+    value = _MEMO.get(key)
+    if value is None:
+        if len(_MEMO) > 256:
+            _MEMO.clear()
+        value = _MEMO[key] = compute()
+    return value
+
+
 class _TargetBase(BaseModel):
     """What every target provides; subclasses define the layout."""
 
@@ -97,8 +116,11 @@ class _TargetBase(BaseModel):
     def n_corners(self) -> int:
         return int(self.corner_ids.shape[0])
 
-    @functools.cached_property
+    @property
     def _geometry(self) -> tuple[I32, F64]:
+        return _memo(self, "geometry", self._sorted_geometry)  # type: ignore[return-value]
+
+    def _sorted_geometry(self) -> tuple[I32, F64]:
         ids, pts = self._compute_geometry()
         order = np.argsort(ids, kind="stable")
         ids, pts = ids[order].astype(np.int32), pts[order].astype(np.float64)
@@ -106,17 +128,17 @@ class _TargetBase(BaseModel):
         pts.flags.writeable = False
         return ids, pts
 
-    @functools.cached_property
-    def _id_lookup(self) -> dict[int, int]:
-        return {int(i): k for k, i in enumerate(self.corner_ids)}
-
     def board_points(self, ids: npt.ArrayLike) -> F64:
         """Board-frame positions (N, 3) of the corners with the given ids; TargetError for an unknown id."""
         ids_arr = np.asarray(ids, dtype=np.int64).ravel()
-        try:
-            rows = [self._id_lookup[int(i)] for i in ids_arr]
-        except KeyError as e:
-            raise TargetError(f"corner id {e.args[0]} is not on this {self.kind} target") from e
+        known = self.corner_ids
+        rows = np.clip(np.searchsorted(known, ids_arr), 0, len(known) - 1)
+        bad = known[rows] != ids_arr
+        if np.any(bad):
+            raise TargetError(
+                f"corner id {int(ids_arr[bad][0])} is not on this {type(self).__name__} "
+                f"(ids {int(known[0])}..{int(known[-1])})"
+            )
         return np.asarray(self.corner_points_m[rows], dtype=np.float64).reshape(-1, 3)
 
     def _compute_geometry(self) -> tuple[I32, F64]:
@@ -228,6 +250,11 @@ class AprilGridTarget(_TargetBase):
         return "DICT_APRILTAG_36h11"
 
     @property
+    def smallest_feature_m(self) -> float:
+        """Edge of one tag bit, metres: what must stay a few pixels wide for the tags to decode."""
+        return self.tag_size_m / (int(aruco_dictionary(self.dictionary).markerSize) + 2 * self.border_bits)
+
+    @property
     def n_tags(self) -> int:
         return self.tag_cols * self.tag_rows
 
@@ -271,9 +298,9 @@ class AprilGridTarget(_TargetBase):
         ids = (self.tag_ids[:, None] * 4 + np.arange(4)[None, :]).ravel()
         return ids.astype(np.int32), np.concatenate([xy, np.zeros((xy.shape[0], 1))], axis=1)
 
-    @functools.cached_property
+    @property
     def _cells(self) -> npt.NDArray[np.bool_]:
-        return _marker_cells(self.dictionary, self.tag_ids, self.border_bits)
+        return _memo(self, "cells", lambda: _marker_cells(self.dictionary, self.tag_ids, self.border_bits))  # type: ignore[return-value]
 
     def _sample_xy(self, x: F64, y: F64) -> F64:
         s, pitch = self.tag_size_m, self.pitch_m
@@ -353,6 +380,11 @@ class CharucoTarget(_TargetBase):
         return self
 
     @property
+    def smallest_feature_m(self) -> float:
+        """Edge of one marker bit, metres: what must stay a few pixels wide for the markers to decode."""
+        return self.marker_size_m / (int(aruco_dictionary(self.dictionary).markerSize) + 2)
+
+    @property
     def n_markers(self) -> int:
         return (self.squares_x * self.squares_y) // 2
 
@@ -361,9 +393,12 @@ class CharucoTarget(_TargetBase):
         m = self.margin_m
         return -m, -m, self.squares_x * self.square_size_m + m, self.squares_y * self.square_size_m + m
 
-    @functools.cached_property
+    @property
     def marker_square_ids(self) -> I32:
         """(squares_y, squares_x) marker id in each square, -1 for the black squares (OpenCV's layout)."""
+        return _memo(self, "squares", self._square_ids)  # type: ignore[return-value]
+
+    def _square_ids(self) -> I32:
         yy, xx = np.mgrid[0 : self.squares_y, 0 : self.squares_x]
         parity = 0 if (self.legacy_pattern and self.squares_y % 2 == 0) else 1
         has_marker = (xx + yy) % 2 == parity
@@ -389,10 +424,10 @@ class CharucoTarget(_TargetBase):
         xy = np.stack([(ids % nx + 1), (ids // nx + 1)], axis=1) * self.square_size_m
         return ids.astype(np.int32), np.concatenate([xy, np.zeros((ids.size, 1))], axis=1)
 
-    @functools.cached_property
+    @property
     def _cells(self) -> npt.NDArray[np.bool_]:
         ids = np.sort(self.marker_square_ids[self.marker_square_ids >= 0])
-        return _marker_cells(self.dictionary, ids, 1)
+        return _memo(self, "cells", lambda: _marker_cells(self.dictionary, ids, 1))  # type: ignore[return-value]
 
     def _sample_xy(self, x: F64, y: F64) -> F64:
         sq = self.square_size_m

@@ -13,6 +13,8 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from rig.configio import load_model
+from rig.sim.clock import ClockConfig, LinkConfig
+from rig.sim.faults import FaultConfig
 
 CAMERA_ID = r"^[a-z0-9][a-z0-9_-]{0,31}$"
 
@@ -148,6 +150,22 @@ class StereoNoiseConfig(Frozen):
     random_hole_prob: float = Field(0.002, ge=0, le=1, description="share of other pixels lost at random")
 
 
+class SimTimingConfig(Frozen):
+    """Sensor timing of a simulated camera beyond its fps and exposure (see rig/sim/timing.py)."""
+
+    readout_ms: float = Field(13.0, ge=0, le=100, description="full-frame readout time (rolling shutter), ms")
+    shutter: Literal["rolling", "global"] = Field("rolling", description="colour shutter type")
+    frame_period_error_ppm: float = Field(
+        0.0, ge=-5000, le=5000, description="real frame period error vs 1/fps when free running, ppm"
+    )
+    trigger_latency_us: float = Field(50.0, ge=0, le=10000, description="FSYNC pulse to exposure start, us")
+    trigger_jitter_us: float = Field(2.0, ge=0, le=1000, description="1-sigma jitter of that latency, us")
+    timestamp_offset: Literal["start", "middle", "end"] = Field(
+        "end", description="what the device timestamp marks on row 0 (end of exposure = start of readout)"
+    )
+    stream_start_s: float = Field(0.0, ge=0, description="rig time at which this camera starts streaming, s")
+
+
 class SimCameraConfig(CameraBase):
     """A simulated OAK-like RGB-D camera standing in the simulated world."""
 
@@ -156,6 +174,12 @@ class SimCameraConfig(CameraBase):
     pose: PoseConfig = Field(description="where the camera stands and looks")
     lens: LensConfig = Field(LensConfig(), description="colour lens model")
     stereo: StereoNoiseConfig = Field(StereoNoiseConfig(), description="depth error model")
+    clock: ClockConfig = Field(
+        ClockConfig(), description="device clock: offset, drift, host-sync error (unset values drawn from the seed)"
+    )
+    link: LinkConfig = Field(LinkConfig(), description="USB/PoE latency from readout to the host")
+    timing: SimTimingConfig = Field(SimTimingConfig(), description="readout, shutter, trigger and timestamp timing")
+    faults: FaultConfig = Field(FaultConfig(), description="faults on a schedule: drops, disconnects, stalls")
 
 
 class OakCameraConfig(CameraBase):

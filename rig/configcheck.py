@@ -19,4 +19,16 @@ def check_config_file(path: str | Path) -> str:
 
         load_rig_config(p)
         return "rig"
-    raise ConfigError(f"{p}: not a known config (a rig has 'cameras'); see configs/ for examples")
+    if data.get("kind") in ("aprilgrid", "charuco") or "target_type" in data:
+        from calibration.errors import TargetError
+        from calibration.targets import load_target
+
+        try:
+            load_target(p)
+        except TargetError as e:
+            raise ConfigError(str(e)) from e
+        return "target"
+    raise ConfigError(
+        f"{p}: not a known config (a rig has 'cameras', a target has 'kind: aprilgrid|charuco'); "
+        "see configs/ for examples"
+    )

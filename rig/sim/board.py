@@ -8,14 +8,16 @@ Poses are ``T_world_board`` in the target's own board frame (Kalibr's for AprilG
 ``calibration.targets``), so ``corners_world(t)`` are the exact ground truth of what a detector should find.
 
 A carried board follows seeded keyframes joined by minimum-jerk moves (position and rotation, C2-smooth, at
-rest at each keyframe): the operator walks around inside a ring of cameras, faces the board towards one
-camera (or between two) at a time, at varied distances, tilts, rolls and speeds, and now and then holds still.
+rest at each keyframe). The operator walks around inside the ring of cameras, lap after lap: for each camera
+in ring order, one pose square to it (tilt under 10 degrees), a few tilted ones (up to ``max_tilt_deg``), then
+one facing between it and the next camera so that neighbours share views; at varied distances, heights, rolls
+and speeds, holding still now and then. A lap takes roughly 5-8 s per camera: give ``duration_s`` at least one.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
@@ -45,7 +47,8 @@ class StaticBoardMotion(BaseModel):
 
     kind: Literal["static"] = Field("static", description="Motion type discriminator.")
     centre_m: Vec3 = Field(
-        (0.0, 0.0, 0.002), description="World position of the printed face's centre, metres."
+        (0.0, 0.0, 0.006),
+        description="World position of the printed face's centre, metres (default: a 5 mm board lying on the floor).",
     )
     facing: Vec3 = Field(
         (0.0, 0.0, 1.0),
@@ -75,7 +78,7 @@ class CarriedBoardMotion(BaseModel):
     )
     aim_at_m: tuple[Vec3, ...] | None = Field(
         None,
-        description="World points the board faces in turn, in ring order (camera positions); "
+        description="World points the board faces in turn, taken in order of azimuth (camera positions); "
         "None: the rig's camera positions, given when the board is built.",
     )
     volume_radius_m: float | None = Field(
@@ -85,8 +88,11 @@ class CarriedBoardMotion(BaseModel):
         "None: 0.6 m inside the nearest aim point.",
     )
     height_range_m: Range = Field((0.6, 1.9), description="Heights of the board centre, metres.")
-    distance_range_m: Range = Field(
-        (0.8, 3.5), description="Distances from the board centre to the point it faces, metres."
+    distance_range_m: Range | None = Field(
+        None,
+        description="Distances from the board centre to the point it faces, metres; None: from the board's "
+        "size L and smallest printed feature b (a tag bit): max(0.5, L) to max(1.2 L, 300 b), so that bits stay "
+        "about 3 px wide on a 1280 px wide, 70 degree camera.",
     )
     view_cone_deg: float = Field(
         25.0,
@@ -103,8 +109,11 @@ class CarriedBoardMotion(BaseModel):
     max_roll_deg: float = Field(45.0, ge=0, le=180, description="Largest turn of the board about its normal.")
     speed_range_m_s: Range = Field((0.1, 1.0), description="Mean speeds of the moves between poses, m/s.")
     max_turn_rate_deg_s: float = Field(90.0, gt=0, description="Largest mean turn rate of a move, degrees/s.")
-    aim_step_range: Range = Field(
-        (0.2, 0.8), description="How far the aim moves along the ring between poses, in camera spacings."
+    min_move_s: float = Field(0.6, gt=0, description="Shortest move between two poses, seconds.")
+    poses_per_camera: tuple[int, int] = Field(
+        (1, 3),
+        description="Poses aimed at each camera per lap (the first square to it, the others tilted); "
+        "then one pose between it and the next camera.",
     )
     hold_probability: float = Field(0.4, ge=0, le=1, description="Chance the operator holds still at a pose.")
     hold_range_s: Range = Field((0.5, 2.0), description="How long a hold lasts, seconds.")
@@ -115,14 +124,19 @@ class CarriedBoardMotion(BaseModel):
             "height_range_m",
             "distance_range_m",
             "speed_range_m_s",
-            "aim_step_range",
+            "poses_per_camera",
             "hold_range_s",
         ):
-            lo, hi = getattr(self, name)
+            value = getattr(self, name)
+            if value is None:
+                continue
+            lo, hi = value
             if not 0 <= lo <= hi:
                 raise ValueError(f"{name} must be [low, high] with 0 <= low <= high, got [{lo}, {hi}]")
         if self.speed_range_m_s[0] <= 0:
             raise ValueError("speed_range_m_s must be positive")
+        if self.poses_per_camera[0] < 1:
+            raise ValueError("poses_per_camera must be at least 1 (the pose square to the camera)")
         return self
 
 
@@ -214,7 +228,10 @@ def _aim_point(ring: F64, phase: float) -> F64:
 
 
 def carried_trajectory(
-    cfg: CarriedBoardMotion, aim_points_m: npt.ArrayLike, board_size_m: tuple[float, float]
+    cfg: CarriedBoardMotion,
+    aim_points_m: npt.ArrayLike,
+    board_size_m: tuple[float, float],
+    smallest_feature_m: float,
 ) -> tuple[PoseTrajectory, tuple[tuple[float, float], ...]]:
     """Keyframes of an operator carrying the board; returns the trajectory and the held-still intervals."""
     ring = _ring_order(np.asarray(aim_points_m, dtype=np.float64).reshape(-1, 3))
@@ -235,10 +252,12 @@ def carried_trajectory(
         raise SimulationError(
             f"a {board_size_m[0]:.2f} m board does not fit height_range_m {cfg.height_range_m}"
         )
+    size = max(board_size_m)
+    distance_range = cfg.distance_range_m or (max(0.5, size), max(1.2 * size, 300.0 * smallest_feature_m))
     cos_cone = np.cos(np.deg2rad(cfg.view_cone_deg))
     stage_centre = np.array([0.0, 0.0, 0.5 * (z_lo + z_hi)])
 
-    def pose(phase: float) -> tuple[F64, F64]:
+    def pose(phase: float, tilt_range_deg: Range) -> tuple[F64, F64]:
         aim = _aim_point(ring, phase)
         # candidate positions in the volume; keep those in the aimed camera's view, at a drawn distance
         m = 512
@@ -250,22 +269,34 @@ def carried_trajectory(
         rel = cand - aim
         dist = np.linalg.norm(rel, axis=1)
         in_cone = (rel @ axis) / np.maximum(dist, 1e-9) >= cos_cone
-        want = rng.uniform(*cfg.distance_range_m)
+        want = rng.uniform(*distance_range)
         score = np.abs(dist - want) + np.where(in_cone, 0.0, 10.0)
         p = cand[int(np.argmin(score))]
-        # face the aim point, then tilt by up to max_tilt about a random in-plane axis, then roll
+        # face the aim point, tilt about a random in-plane axis, then roll about the new normal
         n = aim - p
         n /= np.linalg.norm(n)
         R = face_rotation(n)
         phi = rng.uniform(0.0, 2 * np.pi)
         tilt_axis = R[:, 0] * np.cos(phi) + R[:, 1] * np.sin(phi)
-        tilt = np.deg2rad(cfg.max_tilt_deg) * np.sqrt(rng.random())
-        R = rotation_about(tilt_axis, tilt) @ R
+        R = rotation_about(tilt_axis, np.deg2rad(rng.uniform(*tilt_range_deg))) @ R
         R = face_rotation(R[:, 2], rng.uniform(-cfg.max_roll_deg, cfg.max_roll_deg))
         return p, R
 
-    phase = float(rng.uniform(0.0, len(ring)))
-    p, R = pose(phase)
+    def plan() -> Iterator[tuple[float, Range]]:
+        """Aim phases and tilt ranges, lap after lap: each camera squarely, then tilted, then towards the next."""
+        square = (0.0, min(10.0, cfg.max_tilt_deg))
+        tilted = (square[1], cfg.max_tilt_deg)
+        lo, hi = cfg.poses_per_camera
+        cam = int(rng.integers(len(ring)))
+        while True:
+            yield cam + rng.uniform(-0.05, 0.05), square
+            for _ in range(int(rng.integers(lo, hi + 1)) - 1):
+                yield cam + rng.uniform(-0.35, 0.35), tilted
+            yield cam + 0.5 + rng.uniform(-0.1, 0.1), (0.0, cfg.max_tilt_deg)  # seen by two neighbours
+            cam += 1
+
+    steps = plan()
+    p, R = pose(*next(steps))
     times, positions, rotations = [0.0], [p], [R]
     holds: list[tuple[float, float]] = []
     t = 0.0
@@ -277,17 +308,24 @@ def carried_trajectory(
             times.append(t)
             positions.append(positions[-1])
             rotations.append(rotations[-1])
-        phase += float(rng.uniform(*cfg.aim_step_range))
-        p, R = pose(phase)
+        p, R = pose(*next(steps))
         dist = float(np.linalg.norm(p - positions[-1]))
         angle = float(np.linalg.norm(Rotation.from_matrix(rotations[-1].T @ R).as_rotvec()))
         duration = max(
-            dist / rng.uniform(*cfg.speed_range_m_s), np.rad2deg(angle) / cfg.max_turn_rate_deg_s, 0.4
+            dist / rng.uniform(*cfg.speed_range_m_s),
+            np.rad2deg(angle) / cfg.max_turn_rate_deg_s,
+            cfg.min_move_s,
         )
         t += duration
         times.append(t)
         positions.append(p)
         rotations.append(R)
+    if len(times) < 3 * len(ring):
+        log.warning(
+            "carried board trajectory of %.0f s is too short to face all %d cameras: raise duration_s",
+            cfg.duration_s,
+            len(ring),
+        )
     traj = PoseTrajectory(
         np.asarray(times), np.asarray(positions), Rotation.from_matrix(np.asarray(rotations))
     )
@@ -328,7 +366,9 @@ class CalibrationBoard:
                     f"carried board '{name}' has nothing to face: set motion.aim_at_m or build the board with "
                     "the rig's camera positions"
                 )
-            self.trajectory, self.held_intervals_s = carried_trajectory(self.motion, aim, target.size_m)
+            self.trajectory, self.held_intervals_s = carried_trajectory(
+                self.motion, aim, target.size_m, target.smallest_feature_m
+            )
         self._build_mesh(thickness_m)
 
     @classmethod

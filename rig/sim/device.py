@@ -72,7 +72,7 @@ class SimDeviceConfig(BaseModel):
     )
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: compared by identity
 class FramePacket:
     """One frame as the host receives it from a (simulated) camera."""
 

@@ -96,10 +96,16 @@ class Session:
 def fifo_arrivals(nominal_s: F64, transfer_s: float) -> F64:
     """Arrival times on an in-order link: each frame arrives no earlier than its nominal time and at least
     ``transfer_s`` after the frame before it (frames in capture order)."""
-    if nominal_s.size == 0:
+    n = nominal_s.size
+    if n == 0:
         return nominal_s.copy()
-    ramp = np.arange(nominal_s.size, dtype=np.float64) * transfer_s
-    out: F64 = np.maximum.accumulate(nominal_s - ramp) + ramp
+    k = np.arange(n, dtype=np.int64)
+    v = nominal_s - k * transfer_s
+    # Frames not held up by any earlier one (within 1 ns, so that rounding never picks a different leader).
+    leader = v >= np.maximum.accumulate(v) - 1e-9
+    j = np.maximum.accumulate(np.where(leader, k, 0))  # the frame each one queues behind (itself if none)
+    # Relative to the leader, so that the result does not depend on where the run of frames starts.
+    out: F64 = nominal_s[j] + (k - j) * transfer_s
     return out
 
 

@@ -174,8 +174,14 @@ class SceneSnapshot:
         *,
         colour: bool = True,
         supersample: int = 3,
+        background: RenderedView | None = None,
     ) -> RenderedView:
-        """Renders one camera. ``supersample`` n casts n x n sub-rays at pixels near antialiased objects."""
+        """Renders one camera. ``supersample`` n casts n x n sub-rays at pixels near antialiased objects.
+
+        ``background`` is a view of other (static) geometry from the same camera, e.g. the studio rendered once:
+        this snapshot's surfaces are composited in front of it by depth, so only moving objects are re-traced.
+        Lighting has no shadows, so the composite is exact wherever the two do not interpenetrate.
+        """
         T = np.asarray(T_world_cam, dtype=np.float64)
         R = T[:3, :3].astype(np.float32)
         origin = T[:3, 3].astype(np.float32)
@@ -187,21 +193,44 @@ class SceneSnapshot:
         z = hit["t"].astype(np.float32)  # ray direction has unit z in the camera frame: t is z-depth
         index = hit["mesh"].astype(np.int16)
         rgb = self.shade(hit, dirs) if colour else np.zeros((h * w, 3), np.float32)
+        bg_z = bg_rgb = None
+        names = self.names
+        if background is not None:
+            bg_z = background.z_m.reshape(-1)
+            bg_rgb = background.rgb.reshape(-1, 3)
+            behind = bg_z <= z
+            z = np.where(behind, bg_z, z)
+            shifted = np.where(index >= 0, index + len(background.names), NO_HIT).astype(np.int16)
+            index = np.where(behind, background.object_index.reshape(-1), shifted).astype(np.int16)
+            if colour:
+                rgb[behind] = bg_rgb[behind]
+            names = background.names + self.names
         if colour and supersample > 1 and self._antialias.any():
-            aa = self._antialias[index.reshape(h, w)]
-            aa = ndimage.binary_dilation(aa, iterations=1)
+            own = index - (len(background.names) if background is not None else 0)
+            mine = (own >= 0) & (own < len(self.meshes))
+            aa = np.zeros(h * w, dtype=bool)
+            aa[mine] = self._antialias[own[mine]]
+            aa = ndimage.binary_dilation(aa.reshape(h, w), iterations=1)
             pix = np.flatnonzero(aa.ravel())
             if pix.size:
-                rgb[pix] = self._supersampled(rays_cam, R, origin, pix, w, supersample)
+                bg = None if bg_z is None or bg_rgb is None else (bg_z[pix], bg_rgb[pix])
+                rgb[pix] = self._supersampled(rays_cam, R, origin, pix, w, supersample, bg)
         return RenderedView(
             rgb=rgb.reshape(h, w, 3),
             z_m=z.reshape(h, w),
             object_index=index.reshape(h, w),
-            names=self.names,
+            names=names,
         )
 
     def _supersampled(
-        self, rays_cam: F32, R: F32, origin: F32, pix: npt.NDArray[np.intp], width: int, n: int
+        self,
+        rays_cam: F32,
+        R: F32,
+        origin: F32,
+        pix: npt.NDArray[np.intp],
+        width: int,
+        n: int,
+        background: tuple[F32, F32] | None = None,
     ) -> F32:
         offsets = (np.arange(n) + 0.5) / n - 0.5
         du, dv = np.meshgrid(offsets, offsets)
@@ -211,6 +240,11 @@ class SceneSnapshot:
         dirs = (sub @ R.T).astype(np.float32)
         hit = self.cast(np.broadcast_to(origin, dirs.shape), dirs)
         rgb = self.shade(hit, dirs)
+        if background is not None:
+            # sub-rays that miss this snapshot (or hit behind the background) see the background pixel
+            bg_z, bg_rgb = (np.repeat(a, n * n, axis=0) for a in background)
+            behind = bg_z <= hit["t"]
+            rgb[behind] = bg_rgb[behind]
         return np.asarray(rgb.reshape(pix.size, n * n, 3).mean(axis=1), dtype=np.float32)
 
 

@@ -41,7 +41,7 @@ class ReplayError(RuntimeError):
     """The replay thread failed (e.g. the sink raised); the original exception is the cause."""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: compared by identity
 class Clip:
     """Pre-rendered frames of one camera at ``fps`` from ``t0_s``: JPEG colour and raw depth, in memory."""
 
@@ -157,7 +157,6 @@ class _Lane:
     last_key: tuple[int, int] = (-1, -1)  # (session, sequence) last delivered
     delivered: int = 0
     late: int = 0
-    pending: int = 0
     version: int = 0
 
 
@@ -180,7 +179,7 @@ class RealtimeReplay:
         t_start_s: float = 0.0,
         late_after_s: float = 0.005,
         plan_window_s: float = 0.25,
-        plan_lead_s: float = 0.1,
+        plan_lead_s: float = 0.2,
     ) -> None:
         if not devices:
             raise ValueError("nothing to replay: give at least one SimDevice")
@@ -296,7 +295,6 @@ class RealtimeReplay:
                 continue
             heapq.heappush(self._heap, (float(ft.arrival_host_s[i]), self._counter, lane_i, ft.record(i)))
             self._counter += 1
-            lane.pending += 1
 
     def _replan(self, lane_i: int) -> None:
         """After a fault was injected: forget the camera's pending packets and plan them again."""
@@ -305,7 +303,6 @@ class RealtimeReplay:
         start = min((e[3].t_exposure_start_s for e in mine), default=lane.planned_until_s)
         self._heap = [e for e in self._heap if e[2] != lane_i]
         heapq.heapify(self._heap)
-        lane.pending = 0
         lane.version = lane.device.faults.version
         self._push(lane_i, start, lane.planned_until_s)
 
@@ -318,7 +315,6 @@ class RealtimeReplay:
         lateness = self.now_s() - timing.arrival_host_s
         with self._lock:
             lane.delivered += 1
-            lane.pending -= 1
             lane.last_key = (timing.session, timing.sequence)
             if lateness > self.late_after_s:
                 lane.late += 1
@@ -345,18 +341,25 @@ class RealtimeReplay:
             for i, lane in enumerate(self._lanes):
                 if lane.device.faults.version != lane.version:
                     self._replan(i)
-            now = self.now_s()
-            for i, lane in enumerate(self._lanes):
-                while lane.planned_until_s < now + self.plan_lead_s:
-                    nxt = lane.planned_until_s + self.plan_window_s
-                    self._push(i, lane.planned_until_s, nxt)
-                    lane.planned_until_s = nxt
-            while self._heap and self._heap[0][0] <= self.now_s():
+            # Plan at most one window of the most urgent camera per pass, so that deliveries interleave with
+            # planning instead of waiting behind every camera's planning at once.
+            urgent = min(range(len(self._lanes)), key=lambda i: self._lanes[i].planned_until_s)
+            lane = self._lanes[urgent]
+            planned = lane.planned_until_s < self.now_s() + self.plan_lead_s
+            if planned:
+                nxt = lane.planned_until_s + self.plan_window_s
+                self._push(urgent, lane.planned_until_s, nxt)
+                lane.planned_until_s = nxt
+            # Everything arriving before every camera's planning horizon is known, so it can go out in order.
+            safe = min(ln.planned_until_s for ln in self._lanes)
+            while self._heap and self._heap[0][0] <= min(self.now_s(), safe):
                 _, _, lane_i, timing = heapq.heappop(self._heap)
                 self._deliver(lane_i, timing)
                 if self._stop.is_set():
                     return
-            next_plan = min(ln.planned_until_s for ln in self._lanes) - self.plan_lead_s
+            if planned:
+                continue
+            next_plan = safe - self.plan_lead_s
             wake_at = min(self._heap[0][0], next_plan) if self._heap else next_plan
             timeout = wake_at - self.now_s()
             if timeout > 0.0:

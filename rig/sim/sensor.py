@@ -12,6 +12,7 @@ range limits are invalid (0), as on the device.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,26 @@ def _srgb_lut() -> U8:
 
 #: linear [0, 1] quantised to 12 bits -> 8-bit sRGB
 _SRGB_LUT = _srgb_lut()
+
+_BANK_LOCK = threading.Lock()
+_bank: F32 = np.zeros(0, dtype=np.float32)
+
+
+def gaussian_noise(shape: tuple[int, ...], rng: np.random.Generator) -> F32:
+    """Standard normal noise of ``shape``, as a window at a random offset into a fixed bank of samples.
+
+    Drawing 3 M fresh normals per colour frame was the sensor's largest cost; a window into a bank four times
+    the frame size is Gaussian per pixel and independent across pixels, and the window offset (drawn from
+    ``rng``) differs per frame and camera, so the result stays deterministic for a seed.
+    """
+    global _bank
+    n = int(np.prod(shape))
+    with _BANK_LOCK:
+        if _bank.size < 4 * n:
+            _bank = np.random.default_rng(0x5EED).standard_normal(4 * n, dtype=np.float32)
+        bank = _bank
+    offset = int(rng.integers(0, bank.size - n + 1))
+    return bank[offset : offset + n].reshape(shape)
 
 
 @dataclass(frozen=True, slots=True)

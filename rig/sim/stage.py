@@ -18,6 +18,7 @@ class Floor:
     """A square floor at z = 0: grey tiles, 0.5 m grid lines, and a circle marking the stage edge."""
 
     name = "floor"
+    static = True
 
     def __init__(self, size_m: float = 10.0, stage_radius_m: float = 1.0, seed: int = 0) -> None:
         h = size_m / 2.0
@@ -46,6 +47,7 @@ class Backdrop:
     """An open cylinder around the stage, matte blue-grey with a faint cloth texture."""
 
     name = "backdrop"
+    static = True
 
     def __init__(
         self, radius_m: float = 4.5, height_m: float = 3.0, segments: int = 96, seed: int = 0

@@ -135,7 +135,7 @@ class FrameTiming:
     burst: bool  # held back by a stall and delivered in the burst after it
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: compared by identity
 class FrameTimings:
     """Timing of a run of frames, one entry per frame, arrays of shape (N,) (fields as in ``FrameTiming``).
 
@@ -257,7 +257,7 @@ class PeriodicTrigger:
         return self._ceil_index(t_s)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: compared by identity
 class PulseTrain:
     """Explicit pulse times (true seconds, increasing); pulse ``i`` has index ``first_index + i``."""
 
@@ -298,6 +298,7 @@ def free_running_starts(
     k1 = math.ceil((d_hi - d0) / period) + 1
     k = np.arange(k0, k1, dtype=np.int64)
     t = clock.to_true(d0 + k * period)
+    t[k == 0] = stream_start_true_s  # exactly, not up to the clock's round-trip rounding
     keep = (t >= lo) & (t < hi)
     return k[keep], t[keep]
 

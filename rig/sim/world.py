@@ -8,6 +8,7 @@ Everything is seeded: the same config, seed and time give identical frames, what
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -18,12 +19,15 @@ import numpy.typing as npt
 from calibration.camera import PinholeRadtan
 from calibration.transforms import invert_T, look_at_T_world_cam
 from rig.config import RigConfig, SimCameraConfig
-from rig.sim.render import Lighting, SceneSnapshot, camera_rays
+from rig.sim.render import Lighting, RenderedView, SceneSnapshot, camera_rays
 from rig.sim.scene import MeshFrame
 from rig.sim.sensor import U8, U16, ColourSensorModel, StereoDepthModel
 from rig.sim.stage import Backdrop, Floor
 
 log = logging.getLogger(__name__)
+
+#: instants closer than this share one snapshot of the moving geometry (see World._snapshot_at)
+SNAPSHOT_QUANTUM_S = 1e-4
 F64 = npt.NDArray[np.float64]
 
 
@@ -153,6 +157,10 @@ class World:
         self.seed = seed
         self.lighting = lighting or Lighting()
         self.motion_blur_samples = max(1, motion_blur_samples)
+        self._static: SceneSnapshot | None = None
+        self._lock = threading.Lock()
+        self._snapshot_cache: tuple[int, list[MeshFrame], SceneSnapshot] | None = None
+        self._static_cache: dict[str, tuple[RenderedView, RenderedView, npt.NDArray[np.bool_]]] = {}
 
     @classmethod
     def from_config(cls, rig: RigConfig, extra_objects: Iterable[WorldObject] = ()) -> World:
@@ -197,24 +205,79 @@ class World:
     def render(
         self, t_s: float, camera_ids: Sequence[str] | None = None, *, exposure_s: float | None = None
     ) -> tuple[dict[str, SensorFrame], FrameSetTruth]:
-        """Renders the chosen cameras (all by default) at true time ``t_s`` (mid exposure)."""
+        """Renders the chosen cameras (all by default) at true time ``t_s`` (mid exposure).
+
+        Static objects (the studio) are traced once per camera and cached; each instant re-traces only what
+        moves and composites it in front of them by depth.
+        """
         heads = self.cameras if camera_ids is None else tuple(self.camera(c) for c in camera_ids)
-        meshes = self.meshes_at(t_s)
-        snapshot = SceneSnapshot(meshes, self.lighting)
+        meshes, snapshot = self._snapshot_at(t_s)
         blur_snapshots: list[SceneSnapshot] = []
         if self.motion_blur_samples > 1:
-            span = (
-                exposure_s
-                if exposure_s is not None
-                else max(h.colour_sensor.exposure_us for h in heads) * 1e-6
-            )
+            span = exposure_s if exposure_s is not None else max(h.colour_sensor.exposure_us for h in heads) * 1e-6
             offsets = (np.arange(self.motion_blur_samples) + 0.5) / self.motion_blur_samples - 0.5
-            blur_snapshots = [SceneSnapshot(self.meshes_at(t_s + o * span), self.lighting) for o in offsets]
-        subject_ids = np.array([m.is_subject for m in meshes] + [False], dtype=bool)
-        frames = {
-            h.camera_id: self._render_head(h, t_s, snapshot, blur_snapshots, subject_ids) for h in heads
-        }
+            blur_snapshots = [SceneSnapshot(self._dynamic_meshes(t_s + o * span), self.lighting) for o in offsets]
+        static_count = len(self._static_snapshot().meshes)
+        subject_ids = np.array(
+            [False] * static_count + [m.is_subject for m in snapshot.meshes] + [False], dtype=bool
+        )
+        frames = {h.camera_id: self._render_head(h, t_s, snapshot, blur_snapshots, subject_ids) for h in heads}
         return frames, self.truth_at(t_s, meshes)
+
+    def _snapshot_at(self, t_s: float) -> tuple[list[MeshFrame], SceneSnapshot]:
+        """All meshes and the moving geometry's BVH at ``t_s``, shared by cameras rendering the same instant.
+
+        Instants closer than SNAPSHOT_QUANTUM_S share one snapshot: hardware-synced cameras expose within
+        ~10 us of each other, and a body moving at 2 m/s moves 0.2 mm in 100 us.
+        """
+        key = round(t_s / SNAPSHOT_QUANTUM_S)
+        with self._lock:
+            cached = self._snapshot_cache
+            if cached is not None and cached[0] == key:
+                return cached[1], cached[2]
+        t_q = key * SNAPSHOT_QUANTUM_S
+        meshes = self.meshes_at(t_q)
+        snapshot = SceneSnapshot([m for m in meshes if not self._mesh_is_static(m)], self.lighting)
+        with self._lock:
+            self._snapshot_cache = (key, meshes, snapshot)
+        return meshes, snapshot
+
+    def render_camera(self, camera_id: str, t_s: float) -> SensorFrame:
+        """One camera at one instant (what a SimDevice's render function calls)."""
+        frames, _ = self.render(t_s, [camera_id])
+        return frames[camera_id]
+
+    # -- static studio cache ------------------------------------------------------------------------------
+    def _is_static(self, obj: WorldObject) -> bool:
+        return bool(getattr(obj, "static", False))
+
+    def _mesh_is_static(self, mesh: MeshFrame) -> bool:
+        return mesh.name in self._static_snapshot().names
+
+    def _dynamic_meshes(self, t_s: float) -> list[MeshFrame]:
+        out: list[MeshFrame] = []
+        for obj in self.objects:
+            if not self._is_static(obj):
+                out.extend(meshes_of(obj, t_s))
+        return out
+
+    def _static_snapshot(self) -> SceneSnapshot:
+        if self._static is None:
+            meshes = [m for obj in self.objects if self._is_static(obj) for m in meshes_of(obj, 0.0)]
+            self._static = SceneSnapshot(meshes, self.lighting)
+        return self._static
+
+    def _static_views(self, head: SimCameraHead) -> tuple[RenderedView, RenderedView, npt.NDArray[np.bool_]]:
+        """The studio from one camera: colour view, depth view, and stereo visibility of its surface."""
+        cached = self._static_cache.get(head.camera_id)
+        if cached is None:
+            static = self._static_snapshot()
+            colour = static.render(head.colour_camera, head.T_world_cam)
+            depth = static.render(head.depth_camera, head.T_world_cam, colour=False)
+            visible = self._stereo_visible(static, head, depth.z_m)
+            cached = (colour, depth, visible)
+            self._static_cache[head.camera_id] = cached
+        return cached
 
     def _render_head(
         self,
@@ -225,18 +288,24 @@ class World:
         subject_ids: npt.NDArray[np.bool_],
     ) -> SensorFrame:
         rng = _frame_seed(self.seed, head.index, t_s)
-        view = snapshot.render(head.colour_camera, head.T_world_cam)
+        bg_colour, bg_depth, bg_visible = self._static_views(head)
+        view = snapshot.render(head.colour_camera, head.T_world_cam, background=bg_colour)
         rgb = view.rgb
         if blur_snapshots:
             rgb = np.mean(
-                [s.render(head.colour_camera, head.T_world_cam).rgb for s in blur_snapshots], axis=0
+                [s.render(head.colour_camera, head.T_world_cam, background=bg_colour).rgb for s in blur_snapshots],
+                axis=0,
             )
         colour = head.colour_sensor.capture(rgb, rng)
         depth_mm = z_true = None
         if head.depth_sensor is not None:
-            dview = snapshot.render(head.depth_camera, head.T_world_cam, colour=False)
+            dview = snapshot.render(head.depth_camera, head.T_world_cam, colour=False, background=bg_depth)
             z_true = dview.z_m
+            # stereo visibility: moving geometry is tested against moving geometry (the studio cannot hide a
+            # subject inside it); studio pixels keep their cached studio visibility and may be hidden by movers
+            moving = dview.object_index >= len(bg_depth.names)
             visible = self._stereo_visible(snapshot, head, dview.z_m)
+            visible &= moving | bg_visible
             depth_mm = head.depth_sensor.measure(dview.z_m, visible, rng)
         mask = subject_ids[view.object_index]
         return SensorFrame(head.camera_id, t_s, colour, depth_mm, z_true, mask)
