@@ -96,7 +96,7 @@ def sim_preview(
     from rig.sim.preview import write_preview
 
     rig = load_rig_config(config)
-    world = build_world(rig)
+    world = build_world(rig, base_dir=config.parent)
     fps = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
     t0 = time.perf_counter()
     sheets = write_preview(world, out, frames, fps, start_s=start)
@@ -132,7 +132,7 @@ def demo(
     from rig.sim.preview import write_preview
 
     rig = load_rig_config(config)
-    world = build_world(rig)
+    world = build_world(rig, base_dir=config.parent)
     fps = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
     t0 = time.perf_counter()
     sheets = write_preview(world, out / "preview", frames, fps, start_s=0.0)

@@ -13,8 +13,10 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from rig.configio import load_model
+from rig.sim.board import CalibrationBoardConfig
 from rig.sim.clock import ClockConfig, LinkConfig
 from rig.sim.faults import FaultConfig
+from rig.sim.subject import SubjectConfig
 
 CAMERA_ID = r"^[a-z0-9][a-z0-9_-]{0,31}$"
 
@@ -175,10 +177,13 @@ class SimCameraConfig(CameraBase):
     lens: LensConfig = Field(LensConfig(), description="colour lens model")
     stereo: StereoNoiseConfig = Field(StereoNoiseConfig(), description="depth error model")
     clock: ClockConfig = Field(
-        ClockConfig(), description="device clock: offset, drift, host-sync error (unset values drawn from the seed)"
+        ClockConfig(),
+        description="device clock: offset, drift, host-sync error (unset values drawn from the seed)",
     )
     link: LinkConfig = Field(LinkConfig(), description="USB/PoE latency from readout to the host")
-    timing: SimTimingConfig = Field(SimTimingConfig(), description="readout, shutter, trigger and timestamp timing")
+    timing: SimTimingConfig = Field(
+        SimTimingConfig(), description="readout, shutter, trigger and timestamp timing"
+    )
     faults: FaultConfig = Field(FaultConfig(), description="faults on a schedule: drops, disconnects, stalls")
 
 
@@ -240,11 +245,52 @@ class StageConfig(Frozen):
     lighting_ambient: float = Field(0.35, ge=0, le=2, description="ambient light level")
 
 
+TARGETS_DIR = Path(__file__).resolve().parents[1] / "configs" / "targets"
+
+
+def resolve_target_reference(value: Any) -> Any:
+    """A board's ``target`` may name a file: ``aprilgrid-6x6`` (in configs/targets/) or a path to a YAML file;
+    it is replaced by the file's content, so saved configs are self-contained."""
+    if not isinstance(value, str):
+        return value
+    from rig.configio import read_yaml
+
+    candidates = [Path(value), TARGETS_DIR / value, TARGETS_DIR / f"{value}.yaml"]
+    for path in candidates:
+        if path.is_file():
+            return read_yaml(path)
+    known = ", ".join(sorted(p.stem for p in TARGETS_DIR.glob("*.yaml")))
+    raise ValueError(f"target '{value}' is neither a YAML file nor one of configs/targets/: {known}")
+
+
 class SimWorldConfig(Frozen):
     """The simulated world a sim rig looks at."""
 
     seed: int = Field(0, ge=0, description="seed for everything random in the world (same seed, same frames)")
     stage: StageConfig = Field(StageConfig(), description="studio floor and backdrop")
+    subjects: list[SubjectConfig] = Field(
+        default_factory=list,
+        description="people (anny bodies in procedural clothes) or your own meshes/scans",
+    )
+    boards: list[CalibrationBoardConfig] = Field(
+        default_factory=list,
+        description="calibration boards (static on the floor, or carried through the volume)",
+    )
+    motion_blur_samples: int = Field(
+        1, ge=1, le=16, description="colour sub-frames averaged over the exposure (1 = no motion blur)"
+    )
+
+    @field_validator("boards", mode="before")
+    @classmethod
+    def _resolve_targets(cls, boards: Any) -> Any:
+        if isinstance(boards, list):
+            return [
+                {**b, "target": resolve_target_reference(b["target"])}
+                if isinstance(b, dict) and "target" in b
+                else b
+                for b in boards
+            ]
+        return boards
 
 
 class RigConfig(Frozen):

@@ -133,3 +133,11 @@ def test_cli_reports_error_without_traceback(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert "did you mean 'fps'" in proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
+
+
+def test_configuration_reference_is_current() -> None:
+    script = Path(__file__).resolve().parents[1] / "scripts" / "gen_config_docs.py"
+    proc = subprocess.run(
+        [sys.executable, str(script), "--check"], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr

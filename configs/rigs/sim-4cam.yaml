@@ -11,3 +11,14 @@ storage: {takes_dir: takes, min_free_gb: 2}
 daemon: {host: 127.0.0.1, port: 8765}
 sim:
   seed: 7
+  subjects:
+    - kind: anny
+      name: performer
+      motion: turn_around
+      motion_duration_s: 8
+      garments:
+        bottom: {kind: skirt}
+  boards:
+    - name: floor-board
+      target: aprilgrid-6x6
+      motion: {kind: static, centre_m: [0.8, -0.75, 0.0]}

@@ -214,14 +214,22 @@ class World:
         meshes, snapshot = self._snapshot_at(t_s)
         blur_snapshots: list[SceneSnapshot] = []
         if self.motion_blur_samples > 1:
-            span = exposure_s if exposure_s is not None else max(h.colour_sensor.exposure_us for h in heads) * 1e-6
+            span = (
+                exposure_s
+                if exposure_s is not None
+                else max(h.colour_sensor.exposure_us for h in heads) * 1e-6
+            )
             offsets = (np.arange(self.motion_blur_samples) + 0.5) / self.motion_blur_samples - 0.5
-            blur_snapshots = [SceneSnapshot(self._dynamic_meshes(t_s + o * span), self.lighting) for o in offsets]
+            blur_snapshots = [
+                SceneSnapshot(self._dynamic_meshes(t_s + o * span), self.lighting) for o in offsets
+            ]
         static_count = len(self._static_snapshot().meshes)
         subject_ids = np.array(
             [False] * static_count + [m.is_subject for m in snapshot.meshes] + [False], dtype=bool
         )
-        frames = {h.camera_id: self._render_head(h, t_s, snapshot, blur_snapshots, subject_ids) for h in heads}
+        frames = {
+            h.camera_id: self._render_head(h, t_s, snapshot, blur_snapshots, subject_ids) for h in heads
+        }
         return frames, self.truth_at(t_s, meshes)
 
     def _snapshot_at(self, t_s: float) -> tuple[list[MeshFrame], SceneSnapshot]:
@@ -293,7 +301,10 @@ class World:
         rgb = view.rgb
         if blur_snapshots:
             rgb = np.mean(
-                [s.render(head.colour_camera, head.T_world_cam, background=bg_colour).rgb for s in blur_snapshots],
+                [
+                    s.render(head.colour_camera, head.T_world_cam, background=bg_colour).rgb
+                    for s in blur_snapshots
+                ],
                 axis=0,
             )
         colour = head.colour_sensor.capture(rgb, rng)
