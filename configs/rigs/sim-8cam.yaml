@@ -15,3 +15,9 @@ storage: {takes_dir: takes, min_free_gb: 2}
 daemon: {host: 127.0.0.1, port: 8765}
 sim:
   seed: 8
+  subjects:
+    - kind: anny
+      name: performer
+      motion: walk_in_place
+      garments:
+        bottom: {kind: trousers}

@@ -122,9 +122,9 @@ class SceneSnapshot:
         return {
             "t": t,
             "mesh": self._gid_lut[np.clip(gid, 0, len(self._gid_lut) - 1)],
-            "triangle": ans["primitive_ids"].numpy().astype(np.int32),
-            "uv": ans["primitive_uvs"].numpy().astype(np.float32),
-            "normal": ans["primitive_normals"].numpy().astype(np.float32),
+            "triangle": ans["primitive_ids"].numpy().view(np.int32),
+            "uv": ans["primitive_uvs"].numpy(),
+            "normal": ans["primitive_normals"].numpy(),
         }
 
     def occluded(self, origins: F32, targets: F32, eps_m: float = 2e-3) -> npt.NDArray[np.bool_]:
@@ -187,26 +187,37 @@ class SceneSnapshot:
         origin = T[:3, 3].astype(np.float32)
         rays_cam = camera_rays(camera)
         h, w = camera.height, camera.width
-        dirs = (rays_cam.reshape(-1, 3) @ R.T).astype(np.float32)
-        origins = np.broadcast_to(origin, dirs.shape)
-        hit = self.cast(origins, dirs)
-        z = hit["t"].astype(np.float32)  # ray direction has unit z in the camera frame: t is z-depth
-        index = hit["mesh"].astype(np.int16)
-        rgb = self.shade(hit, dirs) if colour else np.zeros((h * w, 3), np.float32)
+        flat_rays = rays_cam.reshape(-1, 3)
         bg_z = bg_rgb = None
         names = self.names
-        if background is not None:
+        if background is None:
+            dirs = (flat_rays @ R.T).astype(np.float32)
+            hit = self.cast(np.broadcast_to(origin, dirs.shape), dirs)
+            z = hit["t"]  # ray direction has unit z in the camera frame: t is z-depth
+            index = hit["mesh"]
+            rgb = self.shade(hit, dirs) if colour else np.zeros((h * w, 3), np.float32)
+        else:
+            # only the pixels whose rays can meet this snapshot's geometry are traced
             bg_z = background.z_m.reshape(-1)
             bg_rgb = background.rgb.reshape(-1, 3)
-            behind = bg_z <= z
-            z = np.where(behind, bg_z, z)
-            shifted = np.where(index >= 0, index + len(background.names), NO_HIT).astype(np.int16)
-            index = np.where(behind, background.object_index.reshape(-1), shifted).astype(np.int16)
-            if colour:
-                rgb[behind] = bg_rgb[behind]
+            n_bg = len(background.names)
             names = background.names + self.names
+            z = bg_z.copy()
+            index = background.object_index.reshape(-1).copy()
+            rgb = bg_rgb.copy() if colour else np.zeros((h * w, 3), np.float32)
+            pix = self._footprint(rays_cam, T, camera)
+            if pix.size:
+                dirs = (flat_rays[pix] @ R.T).astype(np.float32)
+                hit = self.cast(np.broadcast_to(origin, dirs.shape), dirs)
+                front = hit["t"] < bg_z[pix]
+                hit = {k: v[front] for k, v in hit.items()}
+                sel = pix[front]
+                z[sel] = hit["t"]
+                index[sel] = hit["mesh"] + n_bg
+                if colour:
+                    rgb[sel] = self.shade(hit, dirs[front])
         if colour and supersample > 1 and self._antialias.any():
-            own = index - (len(background.names) if background is not None else 0)
+            own = index.astype(np.int32) - (len(background.names) if background is not None else 0)
             mine = (own >= 0) & (own < len(self.meshes))
             aa = np.zeros(h * w, dtype=bool)
             aa[mine] = self._antialias[own[mine]]
@@ -221,6 +232,49 @@ class SceneSnapshot:
             object_index=index.reshape(h, w),
             names=names,
         )
+
+    def footprint(
+        self,
+        camera: PinholeRadtan,
+        T_world_cam: npt.ArrayLike,
+        margin_px: float = 2.0,
+        shadow_px_m: float = 0.0,
+    ) -> npt.NDArray[np.intp]:
+        """Flat indices of the pixels whose rays can hit this snapshot's meshes.
+
+        A pixel qualifies when its ray lies inside the bounding box of a mesh's vertices in undistorted
+        normalized coordinates (a triangle projects inside its vertices' box, whatever the lens distortion),
+        widened by ``margin_px`` plus ``shadow_px_m / z_nearest`` (a stereo pair's disparity at 1 m, for the
+        occlusion shadow the geometry casts beside itself). Every pixel when a mesh reaches behind the camera.
+        """
+        rays_cam = camera_rays(camera)
+        return self._footprint(
+            rays_cam, np.asarray(T_world_cam, dtype=np.float64), camera, margin_px, shadow_px_m
+        )
+
+    def _footprint(
+        self,
+        rays_cam: F32,
+        T_world_cam: F64,
+        camera: PinholeRadtan,
+        margin_px: float = 2.0,
+        shadow_px_m: float = 0.0,
+    ) -> npt.NDArray[np.intp]:
+        T_cam_world = np.linalg.inv(T_world_cam)
+        ray_x, ray_y = rays_cam[..., 0].reshape(-1), rays_cam[..., 1].reshape(-1)
+        mask = np.zeros(ray_x.shape, dtype=bool)
+        for mesh in self.meshes:
+            p = mesh.vertices_m.astype(np.float64) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+            if p.shape[0] == 0:
+                continue
+            if np.any(p[:, 2] <= 1e-3):
+                return np.arange(ray_x.size)
+            margin = margin_px + shadow_px_m / float(p[:, 2].min())
+            margin_x, margin_y = margin / camera.fx, margin / camera.fy
+            x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+            inside_x = (ray_x >= x.min() - margin_x) & (ray_x <= x.max() + margin_x)
+            mask |= inside_x & (ray_y >= y.min() - margin_y) & (ray_y <= y.max() + margin_y)
+        return np.flatnonzero(mask)
 
     def _supersampled(
         self,

@@ -71,17 +71,21 @@ class ColourSensorModel:
 
     def capture(self, rgb_linear: F32, rng: np.random.Generator) -> U8:
         """Radiance (H, W, 3) linear -> 8-bit BGR image."""
-        gain = self.exposure_us * self.iso / self.reference_exposure_iso
-        signal = np.clip(rgb_linear * gain, 0.0, None)
+        gain = np.float32(self.exposure_us * self.iso / self.reference_exposure_iso)
         if self.enabled_noise:
             # electrons collected scale with exposure (ISO is analogue gain after collection)
-            electrons_full = self.full_well_e * (100.0 / self.iso)
-            e = signal * electrons_full
-            noisy = e + rng.standard_normal(e.shape, dtype=np.float32) * np.sqrt(
-                e + np.float32(self.read_noise_e**2)
-            )
-            signal = noisy / electrons_full
-        codes = (np.clip(signal, 0.0, 1.0) * (_LUT_SIZE - 1) + 0.5).astype(np.uint16)
+            electrons_full = np.float32(self.full_well_e * (100.0 / self.iso))
+            e = rgb_linear * (gain * electrons_full)  # a new float32 array; the rest works in place
+            np.maximum(e, 0.0, out=e)
+            sigma = np.sqrt(e + np.float32(self.read_noise_e**2))
+            sigma *= gaussian_noise(e.shape, rng)
+            e += sigma
+            e *= np.float32((_LUT_SIZE - 1) / electrons_full)
+        else:
+            e = rgb_linear * (gain * np.float32(_LUT_SIZE - 1))
+        np.clip(e, 0.0, _LUT_SIZE - 1, out=e)
+        e += np.float32(0.5)
+        codes = e.astype(np.uint16)
         return np.ascontiguousarray(_SRGB_LUT[codes[..., ::-1]])
 
 

@@ -315,7 +315,12 @@ class World:
             # stereo visibility: moving geometry is tested against moving geometry (the studio cannot hide a
             # subject inside it); studio pixels keep their cached studio visibility and may be hidden by movers
             moving = dview.object_index >= len(bg_depth.names)
-            visible = self._stereo_visible(snapshot, head, dview.z_m)
+            near_movers = snapshot.footprint(
+                head.depth_camera,
+                head.T_world_cam,
+                shadow_px_m=head.depth_sensor.stereo_focal_px * head.baseline_m,
+            )
+            visible = self._stereo_visible(snapshot, head, dview.z_m, near_movers)
             visible &= moving | bg_visible
             depth_mm = head.depth_sensor.measure(dview.z_m, visible, rng)
         mask = subject_ids[view.object_index]
@@ -323,12 +328,21 @@ class World:
 
     @staticmethod
     def _stereo_visible(
-        snapshot: SceneSnapshot, head: SimCameraHead, z_m: npt.NDArray[np.float32]
+        snapshot: SceneSnapshot,
+        head: SimCameraHead,
+        z_m: npt.NDArray[np.float32],
+        pixels: npt.NDArray[np.intp] | None = None,
     ) -> npt.NDArray[np.bool_]:
-        """A depth pixel is measurable only where both stereo imagers see its surface point."""
+        """A depth pixel is measurable only where both stereo imagers see its surface point.
+
+        ``pixels`` limits the occlusion tests to those flat indices (others count as visible): the pixels
+        near moving geometry, outside which it cannot shadow anything.
+        """
         finite = np.isfinite(z_m)
-        visible = np.zeros(z_m.shape, dtype=bool)
+        visible = finite.copy()
         idx = np.flatnonzero(finite.ravel())
+        if pixels is not None:
+            idx = np.intersect1d(idx, pixels, assume_unique=True)
         if idx.size == 0:
             return visible
         rays = camera_rays(head.depth_camera).reshape(-1, 3)[idx]

@@ -129,3 +129,52 @@ def test_sim_preview_cli_writes_sheets_and_ground_truth(tmp_path: Path) -> None:
     assert frame["targets"]["floor-board"]["corners_world_m"]
     mesh = o3d.io.read_triangle_mesh(str(out / "gt" / frame["subject_mesh_file"]))
     assert len(mesh.triangles) > 20000 and mesh.has_vertex_colors()
+
+
+class _MovingBall:
+    """A ball crossing the view at 4 m/s."""
+
+    name = "ball"
+
+    def __init__(self) -> None:
+        s = o3d.geometry.TriangleMesh.create_sphere(0.2, 60)
+        self._v = np.asarray(s.vertices, np.float32)
+        self._f = np.asarray(s.triangles, np.int32)
+
+    def mesh_at(self, t_s: float):  # type: ignore[no-untyped-def]
+        from rig.sim.scene import MeshFrame, constant_albedo
+
+        v = self._v + np.array([4.0 * t_s, 0.0, 1.0], np.float32)
+        return MeshFrame("ball", v, self._f, constant_albedo((0.9, 0.9, 0.9)), is_subject=True)
+
+
+def test_motion_blur_smears_a_moving_edge(rig4: RigConfig) -> None:
+    one = rig4.model_copy(update={"cameras": [rig4.cameras[0]]})
+    sharp = build_world(one)
+    sharp.objects = [o for o in sharp.objects if o.name in ("floor", "backdrop")] + [_MovingBall()]
+    blurred = build_world(one)
+    blurred.objects = list(sharp.objects)
+    blurred.motion_blur_samples = 6
+    a = sharp.render(0.0)[0]["cam0"].colour_bgr.astype(np.float64).mean(axis=2)
+    b = blurred.render(0.0)[0]["cam0"].colour_bgr.astype(np.float64).mean(axis=2)
+    row = 400 + int(np.argmax(np.abs(np.diff(a[400:420], axis=1)).max(axis=1)))
+    # the sharpest horizontal step across the ball's edge falls by more than half with 8 ms of blur at 4 m/s
+    assert np.abs(np.diff(b[row])).max() < 0.5 * np.abs(np.diff(a[row])).max()
+
+
+def test_stereo_shadows_leave_holes_beside_the_subject(rig4: RigConfig) -> None:
+    world = build_world(rig4)
+    frames, _ = world.render(0.4, ["cam0"])
+    f = frames["cam0"]
+    assert f.depth_mm is not None and f.z_true_m is not None
+    head = world.camera("cam0")
+    subject_z = f.subject_mask[::2, ::2]  # colour is twice the depth resolution
+    assert subject_z.shape == f.depth_mm.shape and subject_z.any()
+    near = ndimage.binary_dilation(subject_z, iterations=6) & ~ndimage.binary_dilation(
+        subject_z, iterations=1
+    )
+    far = ~ndimage.binary_dilation(subject_z, iterations=40) & np.isfinite(f.z_true_m)
+    hole_near = np.mean(f.depth_mm[near] == 0)
+    hole_far = np.mean(f.depth_mm[far] == 0)
+    assert head.depth_sensor is not None
+    assert hole_near > 10 * max(hole_far, head.depth_sensor.random_hole_prob)
