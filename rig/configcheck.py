@@ -21,7 +21,7 @@ def check_config_file(path: str | Path) -> str:
         return "rig"
     if data.get("kind") in ("aprilgrid", "charuco") or "target_type" in data:
         from calibration.errors import TargetError
-        from calibration.targets import load_target
+        from calibration.target_io import load_target
 
         try:
             load_target(p)

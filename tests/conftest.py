@@ -7,3 +7,16 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("ANNY_CACHE_DIR", str(REPO / ".cache" / "anny"))
+
+
+def real_data_dir() -> Path | None:
+    """The shared real data (../shared/data/real beside the checkout, or $RIGCAP_REAL_DATA, or /work/shared)."""
+    candidates = [
+        os.environ.get("RIGCAP_REAL_DATA"),
+        REPO.parent / "shared" / "data" / "real",
+        "/work/shared/data/real",
+    ]
+    for c in candidates:
+        if c and Path(c).is_dir():
+            return Path(c)
+    return None

@@ -11,22 +11,18 @@ import pytest
 
 from calibration.detect import DetectionError, detect_target
 from calibration.errors import CalibrationError, TargetError
-from calibration.targets import (
-    AprilGridTarget,
-    CharucoTarget,
-    dump_target,
-    from_kalibr,
-    load_target,
-    parse_target,
-)
+from calibration.target_io import dump_target, from_kalibr, load_target, parse_target
+from calibration.targets import AprilGridTarget, CharucoTarget
+from tests.conftest import real_data_dir
 
 REPO = Path(__file__).resolve().parents[2]
 TARGETS = REPO / "configs" / "targets"
-REAL = REPO.parent / "shared" / "data" / "real"
+REAL = real_data_dir() or REPO.parent / "shared" / "data" / "real"
 EUROC = REAL / "aprilgrid-frames" / "EuRoC.png"
 CALISCOPE = REAL / "caliscope-charuco-4cam"
 
-needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="shared real data not present")
+# only where the real data is genuinely absent (a checkout without ../shared): never on the project's machines
+needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"shared real data not found at {REAL}")
 
 
 def _kalibr_6x6() -> AprilGridTarget:

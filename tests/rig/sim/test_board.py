@@ -11,7 +11,8 @@ from pydantic import ValidationError
 
 from calibration.camera import PinholeRadtan
 from calibration.detect import detect_target
-from calibration.targets import AprilGridTarget, load_target
+from calibration.target_io import load_target
+from calibration.targets import AprilGridTarget
 from calibration.transforms import apply_T, invert_T, look_at_T_world_cam
 from rig.errors import SimulationError
 from rig.sim.board import (
