@@ -1,0 +1,1 @@
+"""Camera backends behind one interface (base.py), registered by name (registry.py)."""

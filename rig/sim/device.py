@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import zlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from typing import Literal
 
 import cv2
@@ -19,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
+from rig.packets import FramePacket
 from rig.sim.clock import ClockConfig, DeviceClock, HostClockSync, HostLink, LinkConfig
 from rig.sim.faults import FaultConfig, FaultSchedule, Session
 from rig.sim.timing import (
@@ -70,35 +70,6 @@ class SimDeviceConfig(BaseModel):
         description="Packets carry the true FSYNC pulse index, as a backend that has matched frames to pulses; "
         "False leaves it None, as raw OAK frames, for testing the rig's own matching (gt keeps the truth).",
     )
-
-
-@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: compared by identity
-class FramePacket:
-    """One frame as the host receives it from a (simulated) camera."""
-
-    camera_id: str
-    sequence: int  # per pipeline session; restarts at 0 after a reconnect; gaps are drops
-    trigger_index: int | None  # FSYNC pulse index (None: free-running, or not reported)
-    device_ts_s: float  # getTimestampDevice(): device clock, seconds
-    host_ts_s: float  # getTimestamp(): host-synced, seconds
-    arrival_host_s: float  # host time of arrival, seconds
-    t_exposure_mid_true_s: float  # ground truth: the instant the frame shows (frame centre, true rig time)
-    exposure_us: float
-    depth_mm: U16  # (h, w) uint16 millimetres, 0 = no depth
-    colour_bgr: U8 | None  # (H, W, 3) uint8 BGR, or None when colour_jpeg is set
-    colour_jpeg: bytes | None  # JPEG-encoded colour, or None when colour_bgr is set
-    gt: FrameTiming  # full ground-truth timing (session, trigger time, exposure/readout, burst flag)
-
-    def colour(self) -> U8:
-        """The colour image as (H, W, 3) uint8 BGR, decoding JPEG if needed."""
-        if self.colour_bgr is not None:
-            return self.colour_bgr
-        if self.colour_jpeg is None:
-            raise ValueError(f"packet {self.camera_id}#{self.sequence} carries no colour")
-        img = cv2.imdecode(np.frombuffer(self.colour_jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if img is None:
-            raise ValueError(f"packet {self.camera_id}#{self.sequence}: colour JPEG does not decode")
-        return np.asarray(img, dtype=np.uint8)
 
 
 def encode_jpeg(colour_bgr: U8, quality: int = 90) -> bytes:
@@ -271,6 +242,7 @@ class SimDevice:
             colour_bgr=colour_bgr,
             colour_jpeg=colour_jpeg,
             gt=timing,
+            session=timing.session,
         )
 
     def frames(

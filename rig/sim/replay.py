@@ -26,7 +26,8 @@ from types import TracebackType
 import numpy as np
 import numpy.typing as npt
 
-from rig.sim.device import FramePacket, RenderFn, SimDevice, check_frame, encode_jpeg
+from rig.packets import FramePacket
+from rig.sim.device import RenderFn, SimDevice, check_frame, encode_jpeg
 from rig.sim.timing import FrameTiming, TriggerSource
 
 logger = logging.getLogger(__name__)

@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from rig.config import RigConfig, SimCameraConfig
+from rig.packets import FramePacket
 from rig.sim.build import build_world
-from rig.sim.device import FramePacket, RenderFn, SimDevice, SimDeviceConfig, encode_jpeg
+from rig.sim.device import RenderFn, SimDevice, SimDeviceConfig, encode_jpeg
 from rig.sim.replay import Clip, RealtimeReplay
 from rig.sim.sensor import U8, U16
 from rig.sim.timing import FrameTiming, PeriodicTrigger, TimingConfig, TriggerSource

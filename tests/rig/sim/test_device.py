@@ -9,8 +9,9 @@ import time
 import numpy as np
 import pytest
 
+from rig.packets import FramePacket
 from rig.sim.clock import ClockConfig, LinkConfig
-from rig.sim.device import FramePacket, SimDevice, SimDeviceConfig
+from rig.sim.device import SimDevice, SimDeviceConfig
 from rig.sim.faults import FaultConfig, FaultWindowConfig
 from rig.sim.replay import Clip, DropOldestQueue, RealtimeReplay, ReplayError
 from rig.sim.timing import PeriodicTrigger, TimingConfig

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rig.config import RigConfig, load_rig_config
-from rig.sim.device import FramePacket
+from rig.packets import FramePacket
 from rig.sim.rigsim import SimRig
 
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
