@@ -9,7 +9,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
@@ -18,11 +18,16 @@ from rich.table import Table
 
 from rig.errors import RigError
 
+if TYPE_CHECKING:
+    from rig.client import DaemonClient
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="rigcap: multi-camera RGB-D capture rig.")
 sim_app = typer.Typer(no_args_is_help=True, help="The simulated world: preview the stage, render takes.")
 config_app = typer.Typer(no_args_is_help=True, help="Check configuration files.")
+stream_app = typer.Typer(no_args_is_help=True, help="Start and stop streaming on the daemon.")
 app.add_typer(sim_app, name="sim")
 app.add_typer(config_app, name="config")
+app.add_typer(stream_app, name="stream")
 
 console = Console()
 err_console = Console(stderr=True)
@@ -33,6 +38,13 @@ DEFAULT_RIG = REPO_CONFIGS / "rigs" / "sim-4cam.yaml"
 
 ConfigOpt = Annotated[Path, typer.Option("--config", "-c", help="rig config YAML")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print machine-readable JSON")]
+UrlOpt = Annotated[
+    str | None, typer.Option("--url", envvar="RIG_URL", help="daemon URL (default: from the state dir)")
+]
+StateOpt = Annotated[
+    Path | None,
+    typer.Option("--state-dir", envvar="RIG_STATE_DIR", help="daemon state directory (token, address)"),
+]
 
 
 def log_file() -> Path:
@@ -161,13 +173,181 @@ def demo(
     console.print(f"report: {out / 'report.json'}")
 
 
+# -- the daemon and its clients ------------------------------------------------------------------------------
+@app.command("daemon")
+def daemon_cmd(
+    config: ConfigOpt = DEFAULT_RIG,
+    state_dir: StateOpt = None,
+    host: Annotated[
+        str | None, typer.Option(help="listen address (default: the config's, 127.0.0.1)")
+    ] = None,
+    port: Annotated[
+        int | None, typer.Option(help="TCP port (0 = any free port; default: the config's)")
+    ] = None,
+    sim_clip_frames: Annotated[
+        int, typer.Option(min=1, max=600, help="frames pre-rendered per simulated camera")
+    ] = 8,
+) -> None:
+    """Run the rig daemon in the foreground (SIGTERM or Ctrl-C stops it cleanly)."""
+    from rig.client import default_state_dir
+    from rig.config import load_rig_config
+    from rig.daemon.main import run_daemon
+
+    rig = load_rig_config(config)
+    run_daemon(
+        rig,
+        state_dir or default_state_dir(),
+        host=host,
+        port=port,
+        clip_frames=sim_clip_frames,
+        base_dir=config.parent,
+    )
+
+
+def _client(url: str | None, state_dir: Path | None) -> DaemonClient:
+    from rig.client import DaemonClient
+
+    return DaemonClient(url, state_dir)
+
+
+def _print_status(status: dict[str, object]) -> None:
+    cams = status.get("cameras", {})
+    table = Table(title=f"{status.get('rig')}: {status.get('state')}")
+    for col in ("camera", "kind", "status", "fps", "frames", "drops", "restarts", "last error"):
+        table.add_column(col)
+    assert isinstance(cams, dict)
+    for cam_id, c in cams.items():
+        table.add_row(
+            cam_id,
+            str(c.get("kind", "")),
+            str(c.get("status", "")),
+            f"{c.get('fps', 0):.1f}",
+            str(c.get("frames", 0)),
+            str(c.get("sequence_gaps", 0)),
+            str(c.get("restarts", 0)),
+            escape(str(c.get("last_error") or "")),
+        )
+    console.print(table)
+
+
+@app.command()
+def status(url: UrlOpt = None, state_dir: StateOpt = None, as_json: JsonOpt = False) -> None:
+    """The daemon's state and every camera's condition."""
+    result = _client(url, state_dir).get("/api/status")
+    if as_json:
+        print(json.dumps(result, indent=2))
+    else:
+        _print_status(result)
+
+
+@app.command()
+def devices(url: UrlOpt = None, state_dir: StateOpt = None, as_json: JsonOpt = False) -> None:
+    """Devices every backend can see (OAKs over USB and PoE, simulated cameras)."""
+    result = _client(url, state_dir).get("/api/devices")
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return
+    table = Table(title="devices")
+    for col in ("backend", "device id", "name", "connection", "state"):
+        table.add_column(col)
+    for backend, info in result.items():
+        if "error" in info:
+            table.add_row(backend, "-", escape(info["error"]), "", "unavailable")
+        for d in info.get("devices", []):
+            table.add_row(backend, d["device_id"], d["name"], d["connection"], d["state"])
+    console.print(table)
+
+
+@stream_app.command("start")
+def stream_start(url: UrlOpt = None, state_dir: StateOpt = None, as_json: JsonOpt = False) -> None:
+    """Start streaming every camera."""
+    result = _client(url, state_dir).post("/api/stream/start")
+    print(json.dumps(result, indent=2)) if as_json else console.print(f"state: {result['state']}")
+
+
+@stream_app.command("stop")
+def stream_stop(url: UrlOpt = None, state_dir: StateOpt = None, as_json: JsonOpt = False) -> None:
+    """Stop streaming."""
+    result = _client(url, state_dir).post("/api/stream/stop")
+    print(json.dumps(result, indent=2)) if as_json else console.print(f"state: {result['state']}")
+
+
+@app.command()
+def preview(
+    camera: Annotated[str, typer.Argument(help="camera id, e.g. cam0")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="JPEG file to write")] = Path("preview.jpg"),
+    url: UrlOpt = None,
+    state_dir: StateOpt = None,
+) -> None:
+    """Save the latest colour frame of one camera as JPEG."""
+    response = _client(url, state_dir).request("GET", f"/api/cameras/{camera}/preview.jpg")
+    out.write_bytes(response.content)
+    console.print(f"{camera} -> {out} ({len(response.content)} bytes)")
+
+
+@app.command()
+def events(
+    url: UrlOpt = None,
+    state_dir: StateOpt = None,
+    as_json: JsonOpt = False,
+    count: Annotated[int, typer.Option(help="stop after this many events (0 = follow forever)")] = 0,
+    stats: Annotated[bool, typer.Option(help="include the periodic per-camera stats events")] = False,
+    history: Annotated[bool, typer.Option(help="start with the events the daemon still remembers")] = False,
+) -> None:
+    """Follow the daemon's event stream: state changes, alarms, camera stats."""
+    seen = 0
+    for event in _client(url, state_dir).events(since=0 if history else None):
+        if event["kind"] == "stats" and not stats:
+            continue
+        if as_json:
+            print(json.dumps(event), flush=True)
+        else:
+            rest = {k: v for k, v in event.items() if k not in ("seq", "time", "kind")}
+            stamp = time.strftime("%H:%M:%S", time.localtime(event["time"]))
+            style = "red" if event["kind"] in ("alarm", "camera_crashed", "camera_hung") else "cyan"
+            console.print(f"{stamp} [{style}]{event['kind']}[/] {escape(json.dumps(rest))}")
+        seen += 1
+        if count and seen >= count:
+            return
+
+
+@app.command()
+def doctor(
+    config: ConfigOpt = DEFAULT_RIG,
+    takes_dir: Annotated[Path | None, typer.Option(help="where takes go (default: the config's)")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Check this machine for capture: USB permissions and udev rules, libusb, disk space and speed, trigger box,
+    clock sync, depthai."""
+    from rig.config import load_rig_config
+    from rig.doctor import run_checks
+
+    rig = load_rig_config(config)
+    checks = run_checks(rig, takes_dir)
+    failed = [c for c in checks if c["status"] == "fail"]
+    if as_json:
+        print(json.dumps(checks, indent=2))
+    else:
+        table = Table(title="rig doctor")
+        for col in ("check", "status", "detail"):
+            table.add_column(col)
+        colours = {"ok": "green", "warn": "yellow", "fail": "red", "skip": "dim"}
+        for c in checks:
+            table.add_row(c["name"], f"[{colours[c['status']]}]{c['status']}[/]", escape(c["detail"]))
+        console.print(table)
+    raise typer.Exit(1 if failed else 0)
+
+
 def main() -> None:
     """Console entry point: user errors are one red line and exit 2; bugs keep their traceback and a log path."""
     from calibration.errors import CalibrationError
 
     try:
         code = app(standalone_mode=False)
-    except (RigError, CalibrationError) as e:
+    except RigError as e:
+        err_console.print(f"[red]error:[/] {escape(str(e))}")
+        sys.exit(int(getattr(e, "exit_code", 2)))
+    except CalibrationError as e:
         err_console.print(f"[red]error:[/] {escape(str(e))}")
         sys.exit(2)
     except typer.Exit as e:

@@ -54,7 +54,9 @@ class FactoryCalibration:
     """What the device's EEPROM says about its colour camera, in the project's camera model."""
 
     colour: PinholeRadtan
-    depth_aligned: PinholeRadtan | None  # the colour model at the depth resolution (depth is aligned to colour)
+    depth_aligned: (
+        PinholeRadtan | None
+    )  # the colour model at the depth resolution (depth is aligned to colour)
     stereo_baseline_m: float | None
     source: str  # e.g. "eeprom v7, board OAK-D-PRO"
 

@@ -19,7 +19,9 @@ class BackendEntry:
 
 BACKENDS: dict[str, BackendEntry] = {
     "sim": BackendEntry("rig.backends.sim", "SimBackend", "open3d", "simulated OAK-like RGB-D cameras"),
-    "oak": BackendEntry("rig.backends.depthai", "OakBackend", "depthai", "Luxonis OAK devices through depthai v3"),
+    "oak": BackendEntry(
+        "rig.backends.depthai", "OakBackend", "depthai", "Luxonis OAK devices through depthai v3"
+    ),
 }
 
 

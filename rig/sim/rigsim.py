@@ -114,7 +114,11 @@ class SimRig:
                 yield dev.make_packet(rec, depth, colour_bgr=colour)
 
     def render_clips(
-        self, n_frames: int, fps: float | None = None, jpeg_quality: int = 90
+        self,
+        n_frames: int,
+        fps: float | None = None,
+        jpeg_quality: int = 90,
+        camera_ids: list[str] | None = None,
     ) -> dict[str, Clip]:
         """Pre-renders ``n_frames`` of every camera for real-time replay (the clip loops).
 
@@ -123,7 +127,7 @@ class SimRig:
         rate = fps or (
             self.config.trigger_box.rate_hz if self.config.trigger_box else self.config.cameras[0].fps
         )
-        ids = list(self.devices)
+        ids = list(self.devices) if camera_ids is None else camera_ids
         jpegs: dict[str, list[bytes]] = {c: [] for c in ids}
         depths: dict[str, list[U16]] = {c: [] for c in ids}
         for i in range(n_frames):

@@ -1,0 +1,224 @@
+"""The simulated OAK backend: cameras of the simulated world, streaming in real time.
+
+Rendering 1280x800 frames takes ~0.2 s per camera on 2 cores, so each camera pre-renders a short clip once
+(cached on disk, keyed by everything that shapes the images) and replays it through its device model: clock,
+exposure and readout timing, host latency, faults, and the trigger (FSYNC pulses at the trigger box's rate
+from the rig epoch) when the rig is hardware-synced.
+
+Time: the rig clock is ``time.monotonic() - epoch``; every process of the daemon shares the epoch, so packets
+from separate camera workers are on one clock.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from rig.backends.base import CameraHealth, DeviceInfo, FactoryCalibration, FrameSink
+from rig.config import CameraConfig, RigConfig, SimCameraConfig
+from rig.errors import DeviceError
+from rig.packets import FramePacket
+from rig.sim.device import SimDevice
+from rig.sim.replay import Clip, RealtimeReplay
+from rig.sim.rigsim import SimRig, device_config
+from rig.sim.timing import PeriodicTrigger
+from rig.sim.world import SimCameraHead
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CLIP_FRAMES = 8
+
+
+def clip_cache_dir() -> Path:
+    base = os.environ.get("RIGCAP_CACHE") or os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "rigcap" / "sim-clips"
+
+
+def _clip_key(rig: RigConfig, camera_id: str, n_frames: int, fps: float) -> str:
+    cam = rig.camera(camera_id)
+    payload = {
+        "sim": rig.sim.model_dump(mode="json"),
+        "camera": cam.model_dump(
+            mode="json", include={"colour", "depth", "exposure", "pose", "lens", "stereo"}
+        ),
+        "n": n_frames,
+        "fps": fps,
+        "v": 1,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def load_or_render_clip(
+    rig: RigConfig, make_sim: Callable[[], SimRig], camera_id: str, n_frames: int, fps: float
+) -> Clip:
+    """The camera's clip from the on-disk cache, or rendered (and cached atomically) if absent.
+
+    ``make_sim`` builds the world only when a clip must be rendered (loading the body model costs seconds).
+    """
+    path = clip_cache_dir() / f"{camera_id}-{_clip_key(rig, camera_id, n_frames, fps)}.npz"
+    if path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                jpegs = tuple(bytes(data[f"jpeg{i}"].tobytes()) for i in range(n_frames))
+                depths = tuple(np.ascontiguousarray(data[f"depth{i}"]) for i in range(n_frames))
+            for d in depths:
+                d.flags.writeable = False
+            return Clip(0.0, fps, jpegs, depths)
+        except (OSError, KeyError, ValueError) as e:
+            log.warning("clip cache %s unreadable (%s): rendering again", path, e)
+    t0 = time.monotonic()
+    clip = make_sim().render_clips(n_frames, fps=fps, camera_ids=[camera_id])[camera_id]
+    log.info("rendered %d-frame clip for %s in %.1f s", n_frames, camera_id, time.monotonic() - t0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, np.ndarray] = {}
+    for i, (j, d) in enumerate(zip(clip.colour_jpeg, clip.depth_mm, strict=True)):
+        arrays[f"jpeg{i}"] = np.frombuffer(j, dtype=np.uint8)
+        arrays[f"depth{i}"] = d
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    with os.fdopen(fd, "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+    os.replace(tmp, path)
+    return clip
+
+
+class SimCamera:
+    """One simulated camera streaming in real time (implements ``rig.backends.base.Camera``)."""
+
+    def __init__(self, backend: SimBackend, spec: SimCameraConfig) -> None:
+        self.camera_id = spec.id
+        self.spec = spec
+        self._backend = backend
+        self._rig = backend.rig
+        self._epoch = backend.epoch
+        self._clip_frames = backend.clip_frames
+        self._replay: RealtimeReplay | None = None
+        self._lock = threading.Lock()
+        self._delivered = 0
+        self._last_seq: int | None = None
+        self._gaps = 0
+        self._reconnects = 0
+        self._session = -1
+        self._clip: Clip | None = None
+        self.free_running = False
+
+    @property
+    def rate_hz(self) -> float:
+        box = self._rig.trigger_box
+        return box.rate_hz if box is not None and box.enabled else self.spec.fps
+
+    def configure(self) -> None:
+        self._clip = load_or_render_clip(
+            self._rig, lambda: self._backend.sim, self.camera_id, self._clip_frames, self.rate_hz
+        )
+
+    def start(self, sink: FrameSink) -> None:
+        if self._clip is None:
+            self.configure()
+        assert self._clip is not None
+        now_rig = time.monotonic() - self._epoch
+        box = self._rig.trigger_box
+        synced = box is not None and box.enabled and self.spec.sync_role == "input" and not self.free_running
+        cfg = device_config(self.spec, self._rig.sim.seed, box.rate_hz if synced and box else None)
+        # a (re)started pipeline: sequence numbers and the device clock session start now
+        cfg = cfg.model_copy(update={"stream_start_s": now_rig})
+        device = SimDevice(self.camera_id, cfg)
+        trigger = PeriodicTrigger(box.rate_hz) if synced and box is not None else None
+
+        def counted(packet: FramePacket) -> None:
+            with self._lock:
+                self._delivered += 1
+                if packet.session != self._session:
+                    if self._session >= 0:
+                        self._reconnects += 1
+                    self._session = packet.session
+                    self._last_seq = None
+                if self._last_seq is not None and packet.sequence > self._last_seq + 1:
+                    self._gaps += packet.sequence - self._last_seq - 1
+                self._last_seq = packet.sequence
+            sink(packet)
+
+        self._replay = RealtimeReplay(
+            [device], {self.camera_id: self._clip}, counted, triggers=trigger, t_start_s=now_rig
+        )
+        self._replay.start()
+
+    def stop(self) -> None:
+        replay, self._replay = self._replay, None
+        if replay is not None:
+            replay.stop()
+
+    def inject_disconnect(self, duration_s: float) -> None:
+        if self._replay is None:
+            raise DeviceError(f"{self.camera_id} is not streaming: start the stream before injecting faults")
+        self._replay.inject_disconnect(self.camera_id, duration_s)
+
+    def inject_stall(self, duration_s: float) -> None:
+        if self._replay is None:
+            raise DeviceError(f"{self.camera_id} is not streaming: start the stream before injecting faults")
+        self._replay.inject_stall(self.camera_id, duration_s)
+
+    def health(self) -> CameraHealth:
+        with self._lock:
+            return CameraHealth(
+                connected=True,
+                streaming=self._replay is not None,
+                chip_temperature_c=42.0,
+                usb_speed="SUPER",
+                frames_delivered=self._delivered,
+                frames_dropped_device=self._gaps,
+                reconnects=self._reconnects,
+            )
+
+    def factory_calibration(self) -> FactoryCalibration | None:
+        head = SimCameraHead.from_config(self.spec, 0)
+        return FactoryCalibration(head.colour_camera, head.depth_camera, head.baseline_m, "simulated (exact)")
+
+
+class SimBackend:
+    """Simulated OAK-like cameras of ``rig.sim`` (implements ``rig.backends.base.CameraBackend``)."""
+
+    name = "sim"
+
+    def __init__(
+        self,
+        rig: RigConfig,
+        epoch_monotonic: float | None = None,
+        clip_frames: int = DEFAULT_CLIP_FRAMES,
+        base_dir: Path | None = None,
+    ) -> None:
+        self.rig = rig
+        self.epoch = time.monotonic() if epoch_monotonic is None else epoch_monotonic
+        self.clip_frames = clip_frames
+        self._sim: SimRig | None = None
+        self._base_dir = base_dir
+
+    @property
+    def sim(self) -> SimRig:
+        if self._sim is None:
+            self._sim = SimRig.from_config(self.rig, self._base_dir)
+        return self._sim
+
+    def discover(self) -> list[DeviceInfo]:
+        return [
+            DeviceInfo("sim", c.device_id or f"SIM-{c.id}", "sim", "sim", "available", {"camera": c.id})
+            for c in self.rig.cameras
+            if isinstance(c, SimCameraConfig)
+        ]
+
+    def open(self, spec: CameraConfig) -> SimCamera:
+        if not isinstance(spec, SimCameraConfig):
+            raise DeviceError(f"{spec.id} is a '{spec.kind}' camera, not a simulated one")
+        return SimCamera(self, spec)
+
+    def start_order(self, specs: Sequence[CameraConfig]) -> list[CameraConfig]:
+        # simulated FSYNC has no electrical start-up order; follow the OAK rule (master first) anyway
+        return sorted(specs, key=lambda c: 0 if c.sync_role == "output" else 1)

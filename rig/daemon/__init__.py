@@ -1,0 +1,1 @@
+"""The rig daemon: one supervised worker process per camera, an HTTP/JSON API, an event stream."""

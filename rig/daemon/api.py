@@ -1,0 +1,163 @@
+"""The daemon's HTTP/JSON API (FastAPI). Every endpoint needs the bearer token except ``GET /healthz``.
+
+Errors are JSON ``{"error": "...what is wrong and what to do"}`` with a 4xx status; nothing a client sends can
+crash the daemon or read files outside its folders (there are no path parameters that reach the filesystem).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import secrets
+import threading
+import time
+from collections.abc import AsyncIterator
+from typing import Any, Literal
+
+from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response, StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from rig import __version__
+from rig.daemon.core import Daemon
+from rig.daemon.state import TransitionError
+from rig.errors import DeviceError, RigError
+
+PREVIEW_MIN_INTERVAL_S = 0.2  # at most 5 previews per second per camera, whatever clients ask
+
+
+class FaultRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["disconnect", "stall", "crash", "hang", "kill"] = Field(description="fault to inject")
+    duration_s: float = Field(1.0, gt=0, le=600, description="how long a disconnect or stall lasts")
+
+
+def create_app(daemon: Daemon, token: str) -> FastAPI:
+    app = FastAPI(
+        title="rigcap daemon",
+        version=__version__,
+        description="Controls a multi-camera RGB-D capture rig. Authenticate with `Authorization: Bearer <token>` "
+        "(the token is in the daemon's state directory, file `token`).",
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+    )
+    previews: dict[str, tuple[float, bytes]] = {}
+    preview_lock = threading.Lock()
+
+    def auth(request: Request) -> None:
+        header = request.headers.get("authorization", "")
+        scheme, _, given = header.partition(" ")
+        if scheme.lower() != "bearer" or not secrets.compare_digest(given.strip().encode(), token.encode()):
+            raise HTTPException(
+                401,
+                "missing or wrong bearer token: send `Authorization: Bearer <token>` with the token from the "
+                "daemon's state directory (the rig CLI finds it with --state-dir)",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+
+    guarded = [Depends(auth)]
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        return JSONResponse({"error": exc.detail}, status_code=exc.status_code, headers=exc.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def bad_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        problems = []
+        for e in exc.errors():
+            where = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "body"
+            problems.append(f"{where}: {e.get('msg')}")
+        return JSONResponse({"error": "bad request: " + "; ".join(problems)}, status_code=422)
+
+    @app.exception_handler(TransitionError)
+    async def conflict(request: Request, exc: TransitionError) -> JSONResponse:
+        return JSONResponse({"error": str(exc), "state": exc.current.value}, status_code=409)
+
+    @app.exception_handler(KeyError)
+    async def not_found(request: Request, exc: KeyError) -> JSONResponse:
+        return JSONResponse({"error": str(exc.args[0]) if exc.args else "not found"}, status_code=404)
+
+    @app.exception_handler(DeviceError)
+    async def device_error(request: Request, exc: DeviceError) -> JSONResponse:
+        return JSONResponse({"error": str(exc)}, status_code=503)
+
+    @app.exception_handler(RigError)
+    async def rig_error(request: Request, exc: RigError) -> JSONResponse:
+        return JSONResponse({"error": str(exc)}, status_code=409)
+
+    @app.get("/healthz", summary="liveness probe (no token needed)")
+    def healthz() -> dict[str, Any]:
+        return {"ok": True}
+
+    @app.get("/api/openapi.json", dependencies=guarded, summary="this API's OpenAPI description")
+    def openapi() -> dict[str, Any]:
+        return app.openapi()
+
+    @app.get("/api/status", dependencies=guarded, summary="rig state, cameras, sync")
+    def status() -> dict[str, Any]:
+        return daemon.status()
+
+    @app.get("/api/devices", dependencies=guarded, summary="devices every backend can see")
+    def devices() -> dict[str, Any]:
+        from rig.daemon.discovery import discover_all
+
+        return discover_all(daemon.rig)
+
+    @app.post("/api/stream/start", dependencies=guarded, summary="start streaming every camera")
+    def stream_start() -> dict[str, Any]:
+        return daemon.start_stream()
+
+    @app.post("/api/stream/stop", dependencies=guarded, summary="stop streaming")
+    def stream_stop() -> dict[str, Any]:
+        return daemon.stop_stream()
+
+    @app.get(
+        "/api/cameras/{camera_id}/preview.jpg",
+        dependencies=guarded,
+        summary="latest colour frame as JPEG (rate-limited)",
+        response_class=Response,
+    )
+    def preview(camera_id: str) -> Response:
+        daemon.require_camera(camera_id)
+        now = time.monotonic()
+        with preview_lock:
+            cached = previews.get(camera_id)
+        if cached is not None and now - cached[0] < PREVIEW_MIN_INTERVAL_S:
+            return Response(cached[1], media_type="image/jpeg", headers={"X-Preview-Cached": "1"})
+        jpeg = daemon.preview(camera_id)
+        with preview_lock:
+            previews[camera_id] = (now, jpeg)
+        return Response(jpeg, media_type="image/jpeg")
+
+    @app.post(
+        "/api/cameras/{camera_id}/fault", dependencies=guarded, summary="inject a fault (simulated cameras)"
+    )
+    def fault(camera_id: str, body: FaultRequest) -> dict[str, Any]:
+        return daemon.inject_fault(camera_id, body.kind, body.duration_s)
+
+    @app.get("/api/events", dependencies=guarded, summary="server-sent events: state, alarms, camera stats")
+    async def events(request: Request, since: int | None = None) -> StreamingResponse:
+        async def stream() -> AsyncIterator[bytes]:
+            yield b": rigcap event stream\n\n"
+            agen = daemon.events.subscribe(since)
+            try:
+                while True:
+                    try:
+                        event = await asyncio.wait_for(agen.__anext__(), timeout=15.0)
+                    except TimeoutError:
+                        if await request.is_disconnected():
+                            return
+                        yield b": keep-alive\n\n"
+                        continue
+                    yield f"id: {event['seq']}\nevent: {event['kind']}\ndata: {json.dumps(event)}\n\n".encode()
+            finally:
+                await agen.aclose()
+
+        return StreamingResponse(
+            stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
+        )
+
+    return app

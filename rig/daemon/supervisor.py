@@ -1,0 +1,290 @@
+"""Supervises one worker process per camera: start in the backend's order, watch, restart with backoff.
+
+A worker that exits (crash, killed) or stops heartbeating (hang) is killed if needed and restarted after a
+backoff that doubles up to a ceiling and resets once the camera has streamed for a while. Every gap is an
+event. Frame reports from workers feed per-camera statistics and the ``on_frames`` callback (sync assembly).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import Any, cast
+
+from rig.config import RigConfig
+from rig.daemon.events import EventBus
+from rig.daemon.worker import worker_main
+
+log = logging.getLogger(__name__)
+
+HANG_TIMEOUT_S = 3.0
+STARTUP_TIMEOUT_S = 120.0  # first start of a simulated camera may render its clip
+BACKOFF_FIRST_S = 0.5
+BACKOFF_MAX_S = 10.0
+BACKOFF_RESET_AFTER_S = 30.0
+
+
+@dataclass
+class WorkerState:
+    camera_id: str
+    process: Any = None  # multiprocessing.Process (spawn context)
+    conn: Connection | None = None
+    status: str = "stopped"  # starting | streaming | restarting | failed | stopped
+    started_at: float = 0.0
+    ready_at: float | None = None
+    last_heartbeat: float = 0.0
+    restarts: int = 0
+    backoff_s: float = BACKOFF_FIRST_S
+    restart_at: float | None = None
+    last_error: str | None = None
+    health: dict[str, Any] = field(default_factory=dict)
+    frames: int = 0
+    arrivals: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=120))
+    last_sequence: int | None = None
+    last_session: int | None = None
+    sequence_gaps: int = 0
+    preview: bytes | None = None
+    preview_event: threading.Event = field(default_factory=threading.Event)
+    gap_started: float | None = None
+
+    def fps(self, now: float) -> float:
+        recent = [t for t in self.arrivals if now - t <= 2.0]
+        if len(recent) < 2:
+            return 0.0
+        span = recent[-1] - recent[0]
+        return (len(recent) - 1) / span if span > 0 else 0.0
+
+
+class Supervisor:
+    """Owns the camera worker processes."""
+
+    def __init__(
+        self,
+        rig: RigConfig,
+        events: EventBus,
+        epoch: float,
+        log_dir: Path,
+        clip_frames: int,
+        base_dir: Path | None = None,
+        on_frames: Callable[[str, list[dict[str, Any]]], None] | None = None,
+    ) -> None:
+        self.rig = rig
+        self.events = events
+        self.epoch = epoch
+        self.log_dir = log_dir
+        self.clip_frames = clip_frames
+        self.base_dir = base_dir
+        self.on_frames = on_frames
+        self._ctx = mp.get_context("spawn")
+        self._lock = threading.RLock()
+        self.workers: dict[str, WorkerState] = {c.id: WorkerState(c.id) for c in rig.cameras}
+        self._running = False
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle --------------------------------------------------------------------------------------
+    def start(self, order: list[str]) -> None:
+        with self._lock:
+            self._running = True
+            for cam_id in order:
+                self._spawn(self.workers[cam_id])
+        self._thread = threading.Thread(target=self._watch, name="supervisor", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        with self._lock:
+            self._running = False
+            workers = list(self.workers.values())
+        for w in workers:
+            if w.conn is not None:
+                with contextlib.suppress(BrokenPipeError, OSError):
+                    w.conn.send(("stop",))
+        deadline = time.monotonic() + timeout_s
+        for w in workers:
+            if w.process is not None:
+                w.process.join(max(deadline - time.monotonic(), 0.1))
+                if w.process.is_alive():
+                    log.warning("%s did not stop in time: killing it", w.camera_id)
+                    w.process.kill()
+                    w.process.join(2.0)
+            self._close(w)
+            w.status = "stopped"
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+
+    def _spawn(self, w: WorkerState) -> None:
+        parent, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(
+            target=worker_main,
+            name=f"rig-worker-{w.camera_id}",
+            args=(
+                self.rig.model_dump_json(),
+                w.camera_id,
+                self.epoch,
+                self.clip_frames,
+                child,
+                str(self.log_dir / f"worker-{w.camera_id}.log"),
+                str(self.base_dir) if self.base_dir else "",
+            ),
+            daemon=True,
+        )
+        proc.start()
+        child.close()
+        w.process, w.conn = proc, parent
+        w.status = "starting"
+        w.started_at = time.monotonic()
+        w.ready_at = None
+        w.last_heartbeat = time.monotonic()
+        w.restart_at = None
+        self.events.publish("camera_starting", camera=w.camera_id, pid=proc.pid)
+
+    def _close(self, w: WorkerState) -> None:
+        if w.conn is not None:
+            with contextlib.suppress(OSError):
+                w.conn.close()
+        w.conn = None
+
+    # -- watching ---------------------------------------------------------------------------------------
+    def _watch(self) -> None:
+        while True:
+            with self._lock:
+                if not self._running:
+                    return
+                conns = {w.conn: w for w in self.workers.values() if w.conn is not None}
+            ready = wait(list(conns), timeout=0.1) if conns else []
+            if not conns:
+                time.sleep(0.1)
+            for item in ready:
+                conn = cast(Connection, item)
+                w = conns[conn]
+                try:
+                    while conn.poll():
+                        self._handle(w, conn.recv())
+                except (EOFError, OSError):
+                    pass
+            self._check(time.monotonic())
+
+    def _handle(self, w: WorkerState, msg: tuple[Any, ...]) -> None:
+        kind = msg[0]
+        now = time.monotonic()
+        w.last_heartbeat = now
+        if kind == "ready":
+            w.ready_at = now
+            w.status = "streaming"
+            gap = None if w.gap_started is None else round(now - w.gap_started, 3)
+            self.events.publish("camera_streaming", camera=w.camera_id, pid=msg[1]["pid"], gap_s=gap)
+            w.gap_started = None
+        elif kind == "frames":
+            batch: list[dict[str, Any]] = msg[1]
+            for meta in batch:
+                w.frames += 1
+                w.arrivals.append(meta["arrival_host_s"] + self.epoch)
+                if w.last_session is not None and meta["session"] != w.last_session:
+                    self.events.publish("camera_reconnected", camera=w.camera_id, session=meta["session"])
+                    w.last_sequence = None
+                if w.last_sequence is not None and meta["sequence"] > w.last_sequence + 1:
+                    w.sequence_gaps += meta["sequence"] - w.last_sequence - 1
+                w.last_sequence, w.last_session = meta["sequence"], meta["session"]
+            if self.on_frames is not None:
+                self.on_frames(w.camera_id, batch)
+        elif kind == "heartbeat":
+            w.health = msg[1]
+        elif kind == "preview":
+            w.preview = msg[1]
+            w.preview_event.set()
+        elif kind == "error":
+            w.last_error = msg[1]
+            self.events.publish("camera_error", camera=w.camera_id, message=msg[1])
+        elif kind == "fault_ok":
+            self.events.publish("fault_injected", camera=w.camera_id, fault=msg[1])
+
+    def _check(self, now: float) -> None:
+        with self._lock:
+            if not self._running:
+                return
+            for w in self.workers.values():
+                if w.process is None:
+                    continue
+                if w.restart_at is not None:
+                    if now >= w.restart_at:
+                        w.restarts += 1
+                        self._spawn(w)
+                    continue
+                dead = w.process.exitcode is not None
+                limit = HANG_TIMEOUT_S if w.ready_at is not None else STARTUP_TIMEOUT_S
+                hung = not dead and now - w.last_heartbeat > limit
+                if not (dead or hung):
+                    if w.ready_at is not None and now - w.ready_at > BACKOFF_RESET_AFTER_S:
+                        w.backoff_s = BACKOFF_FIRST_S
+                    continue
+                if hung:
+                    w.process.kill()
+                    w.process.join(2.0)
+                    reason = f"no heartbeat for {now - w.last_heartbeat:.1f} s"
+                    self.events.publish("camera_hung", camera=w.camera_id, message=reason)
+                else:
+                    reason = f"worker exited with code {w.process.exitcode}"
+                    self.events.publish("camera_crashed", camera=w.camera_id, message=reason,
+                                        exitcode=w.process.exitcode)  # fmt: skip
+                w.last_error = w.last_error if w.ready_at is None and w.last_error else reason
+                self._close(w)
+                w.status = "restarting"
+                w.gap_started = w.gap_started or now
+                w.restart_at = now + w.backoff_s
+                self.events.publish("camera_restart_scheduled", camera=w.camera_id, in_s=w.backoff_s)
+                w.backoff_s = min(w.backoff_s * 2.0, BACKOFF_MAX_S)
+
+    # -- requests ---------------------------------------------------------------------------------------
+    def send(self, camera_id: str, msg: tuple[Any, ...]) -> bool:
+        with self._lock:
+            w = self.workers[camera_id]
+            if w.conn is None or w.status != "streaming":
+                return False
+            try:
+                w.conn.send(msg)
+                return True
+            except (BrokenPipeError, OSError):
+                return False
+
+    def preview(self, camera_id: str, timeout_s: float = 2.0) -> bytes | None:
+        w = self.workers[camera_id]
+        w.preview_event.clear()
+        if not self.send(camera_id, ("preview",)):
+            return None
+        w.preview_event.wait(timeout_s)
+        return w.preview
+
+    def kill(self, camera_id: str) -> int | None:
+        """SIGKILLs a camera's worker (tests, and an operator's last resort); it is restarted."""
+        w = self.workers[camera_id]
+        if w.process is None or w.process.pid is None:
+            return None
+        os.kill(w.process.pid, signal.SIGKILL)
+        return int(w.process.pid)
+
+    def snapshot(self) -> dict[str, Any]:
+        now = time.monotonic()
+        with self._lock:
+            return {
+                w.camera_id: {
+                    "status": w.status,
+                    "pid": w.process.pid if w.process is not None else None,
+                    "fps": round(w.fps(now), 2),
+                    "frames": w.frames,
+                    "sequence_gaps": w.sequence_gaps,
+                    "restarts": w.restarts,
+                    "last_error": w.last_error,
+                    "health": w.health,
+                }
+                for w in self.workers.values()
+            }
