@@ -99,6 +99,7 @@ class BoxCore {
       if (overlong_) {
         overlong_ = false;
         len_ = 0;
+        drain();
         begin(false, 0);
         error("LINE_TOO_LONG", "request longer than 80 characters");
         return;
@@ -262,6 +263,7 @@ class BoxCore {
   }
 
   void handle_line(char* line, size_t len) {
+    drain();  // every report of a pulse that has risen goes out before any reply
     if (len > 0 && line[len - 1] == '\r') --len;
     if (len > kMaxRequestChars) {
       begin(false, 0);
@@ -327,7 +329,6 @@ class BoxCore {
   void command(const Token* tok, int ntok) {
     const Token& w = tok[0];
     int nargs_ = ntok - 1;
-    drain();  // every report of a pulse that has risen goes out before this reply
     begin(has_seq_, seq_);
     uint64_t now = pf_.now_us();
     uint64_t v = 0;

@@ -167,7 +167,7 @@ def _stereo_mode(subpixel: bool, lr_check: bool, extended: bool) -> tuple[str, .
 def _colour_max_fps(size: Size) -> float | None:
     w, h = size
     for (mw, mh), fps in _COLOUR_FPS:
-        if w * h <= mw * mh and w <= max(mw, mh) and h <= max(mw, mh):
+        if w <= mw and h <= mh:
             return fps
     return None
 

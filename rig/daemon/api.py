@@ -138,6 +138,10 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     def fault(camera_id: str, body: FaultRequest) -> dict[str, Any]:
         return daemon.inject_fault(camera_id, body.kind, body.duration_s)
 
+    @app.get("/api/events/history", dependencies=guarded, summary="events the daemon remembers (no stats)")
+    def event_history(since: int = 0) -> list[dict[str, Any]]:
+        return daemon.events.history(since)
+
     @app.get("/api/events", dependencies=guarded, summary="server-sent events: state, alarms, camera stats")
     async def events(request: Request, since: int | None = None) -> StreamingResponse:
         async def stream() -> AsyncIterator[bytes]:

@@ -30,7 +30,8 @@ class EventBus:
         with self._lock:
             self._seq += 1
             event = {"seq": self._seq, "time": time.time(), "kind": kind, **fields}
-            self._history.append(event)
+            if kind != "stats":  # periodic stats are live-only; the history keeps what happened
+                self._history.append(event)
             subscribers = list(self._subscribers)
             if self._log_file is not None and kind != "stats":
                 self._log_file.write(json.dumps(event) + "\n")

@@ -177,7 +177,8 @@ class Supervisor:
     def _handle(self, w: WorkerState, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
         now = time.monotonic()
-        w.last_heartbeat = now
+        if kind in ("ready", "heartbeat"):  # only the worker's main loop proves it is alive
+            w.last_heartbeat = now
         if kind == "ready":
             w.ready_at = now
             w.status = "streaming"

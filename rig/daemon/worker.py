@@ -155,8 +155,9 @@ def _inject(camera: Any, kind: str, duration_s: float, send: Any) -> None:
     if kind == "crash":
         os._exit(17)
     if kind == "hang":
-        while True:  # stops heartbeating: the supervisor must notice and kill this process
-            time.sleep(1.0)
+        # freeze every thread of the process, as a wedged driver call would: the supervisor must notice the
+        # missing heartbeats and kill it
+        os.kill(os.getpid(), signal.SIGSTOP)
     if kind == "disconnect":
         camera.inject_disconnect(duration_s)
     elif kind == "stall":

@@ -152,7 +152,10 @@ class AssignerConfig(BaseModel):
         default=0.5, gt=0.0, description="How long a frame waits for its pulse to be reported, s (host time)."
     )
     pulse_horizon_s: float = Field(
-        default=60.0, gt=0.0, description="Pulses kept, seconds back from the newest (bounds memory)."
+        default=60.0,
+        gt=0.0,
+        description="Pulses kept, seconds back from the oldest waiting frame's host time (bounds memory; "
+        "offline, pushing one camera's whole take after another, make it cover the take).",
     )
     fit_max_sigma_fraction: float = Field(
         default=0.125,
@@ -167,14 +170,15 @@ class AssignerConfig(BaseModel):
 
 
 class PulseTimeline:
-    """Trigger pulses known so far: (index, rig time), increasing, kept for ``horizon_s`` (bounded memory).
+    """Trigger pulses known so far: (index, rig time), increasing (bounded memory).
 
     Feed it from the trigger-box driver (``add([p.index], [host_time])``) or from arrays; indices may have
-    gaps (lost reports), times must increase with the index.
+    gaps (lost reports), times must increase with the index. ``trim(now - horizon)`` forgets old pulses (the
+    assigner does it with the frames' host time, so pulses may also be loaded ahead, e.g. offline); at most
+    ``max_pulses`` are kept in any case.
     """
 
-    def __init__(self, horizon_s: float = 60.0, max_pulses: int = 1_000_000) -> None:
-        self.horizon_s = horizon_s
+    def __init__(self, max_pulses: int = 1_000_000) -> None:
         self.max_pulses = max_pulses
         self.index: I64 = np.zeros(0, dtype=np.int64)
         self.times_s: F64 = np.zeros(0)
@@ -212,13 +216,17 @@ class PulseTimeline:
             raise ValueError("pulse indices and times must be finite and strictly increasing")
         self.index = np.concatenate((self.index, idx))
         self.times_s = np.concatenate((self.times_s, t))
-        keep_from = int(np.searchsorted(self.times_s, self.times_s[-1] - self.horizon_s, side="left"))
-        keep_from = max(keep_from, self.index.size - self.max_pulses)
-        if keep_from > 0:
-            self.index, self.times_s = self.index[keep_from:], self.times_s[keep_from:]
+        if self.index.size > self.max_pulses:
+            self.index, self.times_s = self.index[-self.max_pulses :], self.times_s[-self.max_pulses :]
         if self.index.size >= 2:
             di = np.diff(self.index[-65:]).astype(np.float64)
             self._period_s = float(np.median(np.diff(self.times_s[-65:]) / di))
+
+    def trim(self, before_s: float) -> None:
+        """Forget pulses older than ``before_s`` (always keeping the newest)."""
+        keep_from = min(int(np.searchsorted(self.times_s, before_s, side="left")), self.index.size - 1)
+        if keep_from > 0:
+            self.index, self.times_s = self.index[keep_from:], self.times_s[keep_from:]
 
     def nearest(self, t_s: npt.ArrayLike) -> tuple[I64, F64, F64]:
         """For each time, the nearest known pulse: (index, time, margin), -1/nan/nan when none is known.
@@ -489,6 +497,7 @@ class _Camera:
         self.pending = FrameBatch.empty(camera_id)
         self.frames = self.matched = self.unmatched = self.sessions = 0
         self.by_host = self.by_arrival = self.disagreements = self.causality_violations = 0
+        self.no_pulse_runs = 0  # bootstrap attempts of this session that found no pulse (warned once)
 
     # --- helpers
 
@@ -502,6 +511,7 @@ class _Camera:
         self.bootstrapped = False
         self.last_device_ts = -math.inf
         self.sessions += 1
+        self.no_pulse_runs = 0
 
     def _feed(self, run: FrameBatch) -> None:
         self.fit.add_arrivals(run.device_ts_s, run.arrival_host_s)
@@ -621,6 +631,12 @@ class _Camera:
             return self._bootstrap(run, now_s, force)
         assert est is not None  # _fit_usable
         c = self.config
+        # Extrapolate the fit at most a refit interval past its data, then refit (long offline batches).
+        n_fit = int(
+            np.searchsorted(run.device_ts_s, est.device_newest_s + c.clock.refit_interval_s, side="right")
+        )
+        if n_fit < len(run):
+            run = run.select(slice(0, max(n_fit, 1)))
         tol = c.match_tolerance_ms * 1e-3
         lead = c.timestamps.lead_s(run.exposure_us)
         t_pe = est.to_rig(run.device_ts_s) - lead
@@ -663,15 +679,25 @@ class _Camera:
             and waited < c.pulse_wait_s
         ):
             return 0, None
-        hi = float(a[i_star] - lead[i_star])
-        cand_idx, cand_t = self.pulses.between(hi - c.bootstrap_search_s, hi)
-        # Candidate shifts c_j (rig - device at the stamps); map every frame with each, match to known pulses.
-        shift = cand_t[:, None] + lead[i_star] - d[i_star]  # (J, 1)
-        t_pe = d[None, :] + shift - lead[None, :]  # (J, n)
+        q_min = float(q[i_star])
+        # Candidate shifts s = rig - device at the stamps: every known pulse each frame could belong to (a pulse
+        # whose report was lost still shows up through the other frames), merged within the match tolerance.
+        cand: list[F64] = []
+        for i in range(n):
+            hi = float(a[i] - lead[i])
+            _, t_i = self.pulses.between(hi - c.bootstrap_search_s, hi)
+            cand.append(t_i + lead[i] - d[i])
+        shifts = np.sort(np.concatenate(cand)) if cand else np.zeros(0)
+        if shifts.size:
+            starts = np.flatnonzero(np.concatenate(([True], np.diff(shifts) > tol)))
+            shifts = np.array([np.median(g) for g in np.split(shifts, starts[1:])])
+        # Map every frame with each shift onto the known pulses: (J, n).
+        t_pe = d[None, :] + shifts[:, None] - lead[None, :]
         k, tp, margin = self.pulses.nearest(t_pe.ravel())
         k, tp, margin = k.reshape(t_pe.shape), tp.reshape(t_pe.shape), margin.reshape(t_pe.shape)
-        consistent = np.all((k >= 0) & (np.abs(t_pe - tp) <= tol) & (margin > 0.0), axis=1)
-        m = a[i_star] - cand_t - lead[i_star]  # envelope latency (stamp to arrival) under each candidate
+        hit = (k >= 0) & (np.abs(t_pe - tp) <= tol) & (margin > 0.0)
+        consistent = np.count_nonzero(hit, axis=1) >= math.ceil(0.75 * n)
+        m = q_min - shifts  # envelope latency (stamp to arrival) of the fastest frame under each shift
         j_arr: int | None = None
         ok_arr = np.flatnonzero(consistent & (m >= floor))
         if ok_arr.size:
@@ -679,19 +705,23 @@ class _Camera:
         j_host: int | None = None
         host_margin = math.nan
         hv = np.isfinite(h)
-        if c.use_host_ts and np.any(hv) and cand_t.size:
+        if c.use_host_ts and np.any(hv) and shifts.size:
             kh, tph, mh = self.pulses.nearest(h[hv] - lead[hv])
-            rh = h[hv] - lead[hv] - tph
-            shift_h = tph + lead[hv] - d[hv]
-            close = np.all(kh >= 0) and np.all(np.abs(rh) <= c.host_ts_tolerance_ms * 1e-3)
-            if close and float(np.ptp(shift_h)) <= tol:
-                near = np.abs(shift[:, 0] - float(np.median(shift_h)))
+            close = (kh >= 0) & (np.abs(h[hv] - lead[hv] - tph) <= c.host_ts_tolerance_ms * 1e-3)
+            shift_h = (tph + lead[hv] - d[hv])[close]
+            if (
+                np.count_nonzero(close) >= math.ceil(0.75 * np.count_nonzero(hv))
+                and float(np.ptp(shift_h)) <= tol
+            ):
+                near = np.abs(shifts - float(np.median(shift_h)))
                 j = int(np.argmin(near))
                 if near[j] <= tol and consistent[j] and m[j] >= -c.bootstrap_guard_ms * 1e-3:
-                    j_host, host_margin = j, float(np.min(mh))
+                    j_host, host_margin = j, float(np.min(mh[close]))
         if j_host is None and j_arr is None:
             if waited >= c.pulse_wait_s or force:
-                logger.warning(
+                self.no_pulse_runs += 1
+                logger.log(
+                    logging.WARNING if self.no_pulse_runs == 1 else logging.DEBUG,
                     "%s: session %s: no pulse fits its first %d frames (trigger box silent or pulses missing); "
                     "leaving them unmatched",
                     self.camera_id,
@@ -707,8 +737,8 @@ class _Camera:
                 "using host sync; min_latency_ms=%.1f does not fit this link (measured %.1f ms)",
                 self.camera_id,
                 self.session,
-                int(cand_idx[j_host]),
-                int(cand_idx[j_arr]),
+                int(k[j_host, i_star]),
+                int(k[j_arr, i_star]),
                 c.min_latency_ms,
                 float(m[j_host]) * 1e3,
             )
@@ -720,7 +750,7 @@ class _Camera:
             assert j_arr is not None
             j = j_arr
             self.by_arrival += 1
-            later = cand_t[j + 1] - cand_t[j] if j + 1 < cand_t.size else self.pulses.period_s
+            later = shifts[j + 1] - shifts[j] if j + 1 < shifts.size else self.pulses.period_s
             decision = min(float(m[j]) - floor, floor - (float(m[j]) - float(later)))
         logger.info(
             "%s: session %s bootstrapped by %s: pulse %d for frame %d (latency %.2f ms, margin %.2f ms)",
@@ -732,11 +762,12 @@ class _Camera:
             float(m[j]) * 1e3,
             decision * 1e3,
         )
-        self.fit.add_references(d, tp[j] + lead)
+        ok = hit[j]
+        self.fit.add_references(d[ok], tp[j][ok] + lead[ok])
         self._feed(f)
         est = self.fit.estimate(force=True)
         self.bootstrapped = True
-        status = np.full(n, Match.BOOTSTRAP, np.int8)
+        status = np.where(ok, Match.BOOTSTRAP, Match.NO_PULSE).astype(np.int8)
         return n, self._batch(f, est, k[j], tp[j], np.minimum(margin[j], decision), status)
 
     def stats(self) -> CameraAssignStats:
@@ -775,7 +806,7 @@ class TriggerAssigner:
     def __init__(self, config: AssignerConfig | None = None, hardware: bool = True) -> None:
         self.config = config if config is not None else AssignerConfig()
         self.hardware = hardware
-        self.pulses = PulseTimeline(self.config.pulse_horizon_s)
+        self.pulses = PulseTimeline()
         self._cameras: dict[str, _Camera] = {}
         self._now = -math.inf
 
@@ -790,6 +821,14 @@ class TriggerAssigner:
             self._now = max(self._now, now_s)
         return self._now
 
+    def _trim(self) -> None:
+        """Forget pulses older than the horizon before the oldest frame still waiting (or now)."""
+        oldest = min(
+            (float(cam.pending.arrival_host_s[0]) for cam in self._cameras.values() if len(cam.pending)),
+            default=self._now,
+        )
+        self.pulses.trim(min(oldest, self._now) - self.config.pulse_horizon_s)
+
     def add_pulses(
         self, indices: npt.ArrayLike, times_s: npt.ArrayLike, now_host_s: float | None = None
     ) -> list[AssignedBatch]:
@@ -803,7 +842,9 @@ class TriggerAssigner:
         if len(batch):
             self._tick(float(np.max(batch.arrival_host_s)))
             cam.pending = FrameBatch.concatenate(batch.camera_id, [cam.pending, batch])
-        return cam.drain(self._tick(now_host_s), self.hardware, force=False)
+        out = cam.drain(self._tick(now_host_s), self.hardware, force=False)
+        self._trim()
+        return out
 
     def push_packet(self, packet: FramePacket) -> list[TimedFrame]:
         """One packet (live path); returns the frames released, as records carrying their packets."""
@@ -815,6 +856,7 @@ class TriggerAssigner:
         outs = [
             cam.drain(now, self.hardware, force=False) for cam in self._cameras.values() if len(cam.pending)
         ]
+        self._trim()
         return [o for o in outs if len(o)]
 
     def flush(self) -> list[AssignedBatch]:

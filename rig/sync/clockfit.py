@@ -65,13 +65,8 @@ class ClockFitConfig(BaseModel):
     refit_interval_s: float = Field(
         default=1.0,
         gt=0.0,
-        description="Refit at most this often (device seconds) once the fit spans min_span_s; always "
-        "refit before that.",
-    )
-    min_span_s: float = Field(
-        default=10.0,
-        ge=0.0,
-        description="Below this span of data every new sample triggers a refit, seconds.",
+        description="Refit at most this often, device seconds; sooner while the fit is young: whenever the "
+        "data has grown by a tenth of its span (a session's first seconds).",
     )
     arrival_bin_s: float = Field(
         default=1.0,
@@ -292,13 +287,9 @@ class ClockFit:
             if self._open_bin is not None:
                 self._env.add(np.array([self._open_d]), np.array([self._open_v]))
             self._open_bin, self._open_d, self._open_v = b, d, v
-        elif b == self._open_bin:
-            if v < self._open_v:
-                self._open_d, self._open_v = d, v
-        else:  # an older bin (out of order): fold it into the closed envelope only if it lowers it
-            k = int(np.searchsorted(self._env.d, d))
-            if 0 < k <= len(self._env) and abs(self._env.d[k - 1] - d) < self.config.arrival_bin_s:
-                self._env.v[k - 1] = min(self._env.v[k - 1], v)
+        elif b == self._open_bin and v < self._open_v:
+            self._open_d, self._open_v = d, v
+        # (an older bin cannot occur: frames of one session come in capture order)
 
     # --- fitting ------------------------------------------------------------------------------------------
 
@@ -306,9 +297,9 @@ class ClockFit:
         """The current fit, refitted first when new data arrived and a refit is due (or ``force``)."""
         if self._dirty:
             est = self._estimate
-            young = est is None or est.span_s < self.config.min_span_s
-            due = self._d_newest - self._fit_d >= self.config.refit_interval_s
-            if force or young or due:
+            since = self._d_newest - self._fit_d
+            due = since >= min(self.config.refit_interval_s, 0.1 * est.span_s) if est is not None else True
+            if force or due:
                 self._refit()
         return self._estimate
 

@@ -414,8 +414,8 @@ class TriggerBoxEmulator:
         with self._state:
             due = [now + _POLL_S]
             nxt = self._core.next_pulse_us()
-            if nxt is not None:
-                due.append(self._clock.host_s(nxt))
+            if nxt is not None:  # a hair late, so that the pulse's box time has surely come
+                due.append(self._clock.host_s(nxt) + 2e-6)
             if self._later:
                 due.append(self._later[0][0])
         return max(0.0, min(due) - now)
@@ -443,6 +443,7 @@ class TriggerBoxEmulator:
 
     def _on_line(self, master: int, raw: bytes) -> None:
         self.lines_received += 1
+        self._flush_due(master)  # every report of a pulse that has risen goes out before any reply
         try:
             req = p.parse_request(raw.decode("ascii"))
         except UnicodeDecodeError:
@@ -453,7 +454,6 @@ class TriggerBoxEmulator:
             return
         if req is None:
             return
-        self._flush_due(master)  # every report of a pulse that has risen goes out before this reply
         with self._state:
             now_us = self._clock.box_us(self._now())
             reply = self._core.handle(req.command, now_us)

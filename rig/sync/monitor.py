@@ -194,6 +194,7 @@ class SyncMonitor:
         self._spreads: deque[float] = deque(maxlen=c.history_sets)
         self._sets = self._complete = self._skipped = self._alarms = 0
         self._last_key: int | None = None
+        self._last_mode: SyncMode = mode
         self._spread_armed = True
         self._below = 0
         self._recent: deque[SyncAlarm] = deque(maxlen=c.recent_alarms)
@@ -227,8 +228,6 @@ class SyncMonitor:
         if self.config.on_loss == "fallback_software":
             self.mode = "software"
             self._spread_armed, self._below = True, 0
-            for cam in self._cams.values():
-                cam.offset = None
             self._raise(
                 out,
                 SyncAlarm(
@@ -273,9 +272,12 @@ class SyncMonitor:
         c = self.config
         self._sets += 1
         self._complete += s.complete
-        if self._last_key is not None and s.key > self._last_key + 1:
+        if self._last_key is not None and s.key > self._last_key + 1 and s.mode == self._last_mode:
             self._skipped += s.key - self._last_key - 1
-        self._last_key = s.key
+        if s.mode != self._last_mode:  # keys of the other mode: key - sequence starts over
+            for cam in self._cams.values():
+                cam.offset = None
+        self._last_key, self._last_mode = s.key, s.mode
         for cid in s.frames:
             if cid not in self._cams:
                 self._cams[cid] = _Camera(max(4, math.ceil(c.fps_window_s * c.fps * 2)))
@@ -372,7 +374,7 @@ class SyncMonitor:
             gap = sequence - cam.last[1] - 1
             if gap > 0:
                 cam.lost += gap
-            if cam.offset is not None and offset != cam.offset:
+            if cam.offset is not None and offset != cam.offset and gap >= 0:
                 cam.slips += 1
                 delta = offset - cam.offset
                 what = (

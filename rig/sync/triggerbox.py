@@ -567,8 +567,12 @@ class TriggerBox:
         if proto.active != version:
             self._ask(p.ProtoSet(version), p.ProtoReply)
         self._identity = BoxIdentity(ident.model, ident.firmware, ident.serial, version)
-        status = self._ask(p.StatusQuery(), p.StatusReply)
-        rebooted = previous is not None and (previous.serial != ident.serial or status.time_us < last_box_us)
+        status, sent_s, recv_s = self._exchange(p.StatusQuery(), p.StatusReply)
+        rebooted = previous is not None and (
+            previous.serial != ident.serial
+            or status.time_us < last_box_us
+            or self._off_the_fit(status.time_us, 0.5 * (sent_s + recv_s))
+        )
         if rebooted:
             log.warning("trigger box on %s restarted (or was swapped): clock pairing starts over", self.port)
             with self._lock:
@@ -579,6 +583,16 @@ class TriggerBox:
                     self._schedule = None
                     self._running = False
         return self._identity, status, rebooted
+
+    def _off_the_fit(self, box_us: int, host_s: float) -> bool:
+        """A box time far from what the clock fit predicts: the box restarted its clock while we were away
+        (caught even when its new uptime already exceeds the old one)."""
+        fit = self._fit
+        if fit is None:
+            return False
+        elapsed_s = abs(host_s - fit.host_ref_s)
+        allowed_us = 20_000 + 1e-3 * elapsed_s * 1e6  # link delay, plus 1000 ppm of unmodelled drift
+        return abs(box_us - fit.host_to_box_us(host_s)) > allowed_us
 
     # --- internals: requests ---------------------------------------------------------------------------------
 
@@ -801,6 +815,7 @@ def probe(
     result: dict[str, object] = {
         "port": port,
         "reachable": False,
+        "id": None,
         "model": None,
         "firmware": None,
         "serial": None,
@@ -821,6 +836,7 @@ def probe(
         with box:
             ident = box.identify()
             result.update(reachable=True, model=ident.model, firmware=ident.firmware, serial=ident.serial)
+            result["id"] = f"{ident.model} {ident.firmware} {ident.serial}"
             result.update(protocol=ident.protocol, running=box.running)
             fit = box.pair_clock(n=pairs)
             rtts = sorted(box.last_round_trips_us)

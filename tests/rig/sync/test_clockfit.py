@@ -348,6 +348,22 @@ def test_missing_pulse_reports_and_a_silent_box_leave_frames_unmatched_not_misas
         assert np.all(a.status[~matched] == Match.NO_PULSE)
 
 
+@pytest.mark.parametrize("lost", [0, 1, 2, 3, 4, 5, 6, 7])
+def test_a_lost_pulse_report_during_the_bootstrap_costs_one_frame_only(lost: int) -> None:
+    """Whichever of the first pulses is never reported (the fastest frame's included), no frame is misassigned."""
+    faults = {1: FaultConfig(disconnects=(FaultWindowConfig(at_s=5.0, duration_s=1.0),))}
+    devices = make_devices(2, faults=faults, drop_rate=0.0)
+    first_after = 6 * 30  # the reconnected camera's first pulse
+    run = run_rig(
+        devices, 10.0, PeriodicTrigger(RATE_HZ), hide_host=True, drop_pulse_indices=[lost, first_after + lost]
+    )
+    for dev in devices:
+        t, a = run.aligned(dev.camera_id)
+        matched = a.status <= Match.BOOTSTRAP
+        assert np.array_equal(a.trigger_index[matched], t.trigger_index[matched])
+        assert set(t.trigger_index[~matched].tolist()) <= {lost, first_after + lost}
+
+
 def test_host_sync_wrong_by_a_period_is_overruled_by_causality() -> None:
     """A host-synced timestamp one period late would put frames on the host before they were captured."""
     devices = make_devices(2)
@@ -406,3 +422,17 @@ def test_packets_carry_through_the_live_path() -> None:
     assert [f.payload for f in out] == packets
     assert [f.trigger_index for f in out] == [p.gt.trigger_index for p in packets]
     assert all(f.sigma_s < 50e-6 for f in out)
+
+
+def test_pulses_loaded_ahead_for_a_whole_take_offline() -> None:
+    """Offline re-assignment of a recorded take: all pulses first, then every camera's frames in one batch."""
+    devices = make_devices(2, faults=standard_faults())
+    trigger = PeriodicTrigger(RATE_HZ)
+    assigner = TriggerAssigner(AssignerConfig(pulse_horizon_s=200.0))  # covers the take
+    assigner.add_pulses(*trigger.pulses(-1.0, 121.0))
+    for dev in devices:
+        ft = dev.schedule(0.0, 120.0, trigger)
+        out = AssignedBatch.concatenate(
+            dev.camera_id, [assigner.push(FrameBatch.from_timings(dev.camera_id, ft)), *assigner.flush()]
+        )
+        assert np.array_equal(out.trigger_index, ft.trigger_index)

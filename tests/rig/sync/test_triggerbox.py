@@ -8,6 +8,7 @@ emulator. Every wait is a generous deadline on a count; nothing asserts on speed
 
 from __future__ import annotations
 
+import itertools
 import os
 import shutil
 import subprocess
@@ -119,6 +120,15 @@ def target(request: pytest.FixtureRequest) -> Iterator[Target]:
         fn()
 
 
+@pytest.fixture
+def emu_target() -> Iterator[Target]:
+    """The emulator alone, for the tests that inject faults or know its clock."""
+    emu = TriggerBoxEmulator(drift_ppm=50.0, offset_us=123_456_789)
+    path = emu.start()
+    yield Target("emulator", path, emulator=emu, unplug=emu.unplug, box_to_host_truth=emu.clock.host_s)
+    emu.close()
+
+
 class Pulses:
     """Collects pulses from the reader thread; waits for counts."""
 
@@ -154,8 +164,7 @@ class Opened:
     target: Target
 
 
-@pytest.fixture
-def opened(target: Target) -> Iterator[Opened]:
+def _open(target: Target) -> Iterator[Opened]:
     pulses, lost = Pulses(), threading.Event()
     box = TriggerBox(target.port, timeout_s=2.0, on_pulse=pulses, on_lost=lambda _e: lost.set())
     box.open()
@@ -168,9 +177,19 @@ def opened(target: Target) -> Iterator[Opened]:
     box.close()
 
 
-def _emulator_only(target: Target) -> TriggerBoxEmulator:
+@pytest.fixture
+def opened(target: Target) -> Iterator[Opened]:
+    yield from _open(target)
+
+
+@pytest.fixture
+def opened_emu(emu_target: Target) -> Iterator[Opened]:
+    yield from _open(emu_target)
+
+
+def _emulator(target: Target) -> TriggerBoxEmulator:
     if target.emulator is None:
-        pytest.skip("needs fault injection: emulator only")
+        raise AssertionError("emulator target without its emulator")
     return target.emulator
 
 
@@ -218,7 +237,7 @@ def test_box_time_follows_a_fractional_period_exactly(opened: Opened) -> None:
     box.stop()
     for q in pulses:
         assert q.box_time_us == schedule.start_us + (q.index * 33_366_700) // 1000
-    steps = {b.box_time_us - a.box_time_us for a, b in zip(pulses, pulses[1:], strict=False)}
+    steps = {b.box_time_us - a.box_time_us for a, b in itertools.pairwise(pulses)}
     assert steps <= {33_366, 33_367}
 
 
@@ -343,8 +362,9 @@ def test_clock_pairing_residual_and_mapping(opened: Opened) -> None:
         assert abs(mapped - truth) < 1e-3  # sub-millisecond against the box's true clock
 
 
-def test_fitted_drift_matches_the_emulator(target: Target) -> None:
-    emu = _emulator_only(target)
+def test_fitted_drift_matches_the_emulator(emu_target: Target) -> None:
+    target = emu_target
+    emu = _emulator(target)
     assert emu.drift_ppm == 50.0
     box = TriggerBox(target.port, timeout_s=2.0)
     with box:
@@ -373,8 +393,9 @@ def test_unplug_reports_loss_and_operations_say_so(opened: Opened) -> None:
     assert opened.target.port in str(e.value) and "reconnect" in str(e.value)
 
 
-def test_unplug_fails_a_waiting_request_at_once(target: Target) -> None:
-    emu = _emulator_only(target)
+def test_unplug_fails_a_waiting_request_at_once(emu_target: Target) -> None:
+    target = emu_target
+    emu = _emulator(target)
     with TriggerBox(target.port, timeout_s=60.0) as box:
         emu.delay_replies_s = 30.0
         timer = threading.Timer(0.3, emu.unplug)
@@ -384,8 +405,9 @@ def test_unplug_fails_a_waiting_request_at_once(target: Target) -> None:
         timer.join()
 
 
-def test_reconnect_after_the_box_comes_back_on_a_new_pty(opened: Opened) -> None:
-    emu = _emulator_only(opened.target)
+def test_reconnect_after_the_box_comes_back_on_a_new_pty(opened_emu: Opened) -> None:
+    opened = opened_emu
+    emu = _emulator(opened.target)
     box = opened.box
     box.pair_clock(n=6)
     box.set_rate(100.0)
@@ -404,8 +426,22 @@ def test_reconnect_after_the_box_comes_back_on_a_new_pty(opened: Opened) -> None
     assert [q.index for q in opened.pulses.wait_for(3)][:3] == [0, 1, 2]
 
 
-def test_reconnect_to_a_box_that_kept_running(opened: Opened) -> None:
-    emu = _emulator_only(opened.target)
+def test_reconnect_sees_a_reboot_even_after_a_longer_new_uptime() -> None:
+    with TriggerBoxEmulator(offset_us=0) as emu, TriggerBox(emu.path or "", timeout_s=2.0) as box:
+        time.sleep(0.3)  # the box has been up 0.3 s ...
+        box.pair_clock(n=4)
+        seen_us = box.box_time_us()
+        emu.unplug(power_loss=True)
+        path = emu.start()  # ... its clock restarts at 0 ...
+        time.sleep(0.6)
+        assert emu.box_time_us() > seen_us  # ... and has run past everything the driver saw before
+        back = box.reconnect(path, max_wait_s=DEADLINE_S)
+        assert back.box_rebooted and box.clock_fit is None
+
+
+def test_reconnect_to_a_box_that_kept_running(opened_emu: Opened) -> None:
+    opened = opened_emu
+    emu = _emulator(opened.target)
     box = opened.box
     box.set_rate(100.0)
     schedule = box.start()
@@ -422,8 +458,7 @@ def test_reconnect_to_a_box_that_kept_running(opened: Opened) -> None:
     assert box.stats.missed_reports >= later[0].index - seen
 
 
-def test_reconnect_with_backoff_to_the_builtin_box(target: Target) -> None:
-    _emulator_only(target)
+def test_reconnect_with_backoff_to_the_builtin_box() -> None:
     box = TriggerBox.from_config(TriggerBoxConfig(port="sim"), timeout_s=2.0)
     with box:
         emu = box.emulator
@@ -437,8 +472,9 @@ def test_reconnect_with_backoff_to_the_builtin_box(target: Target) -> None:
     assert box.emulator is None  # the box closed the emulator it owned
 
 
-def test_reconnect_gives_up_with_a_clear_error(target: Target) -> None:
-    emu = _emulator_only(target)
+def test_reconnect_gives_up_with_a_clear_error(emu_target: Target) -> None:
+    target = emu_target
+    emu = _emulator(target)
     with TriggerBox(target.port, timeout_s=2.0) as box:
         emu.unplug()
         with pytest.raises(TriggerBoxLost, match="did not come back"):
@@ -447,8 +483,9 @@ def test_reconnect_gives_up_with_a_clear_error(target: Target) -> None:
             box.status()
 
 
-def test_garbled_lines_are_rejected_and_the_reader_lives(opened: Opened) -> None:
-    emu = _emulator_only(opened.target)
+def test_garbled_lines_are_rejected_and_the_reader_lives(opened_emu: Opened) -> None:
+    opened = opened_emu
+    emu = _emulator(opened.target)
     box = opened.box
     emu.garble_next(1)
     with pytest.raises(TriggerBoxTimeout):
@@ -466,8 +503,9 @@ def test_garbled_lines_are_rejected_and_the_reader_lives(opened: Opened) -> None
     assert box.connected and box.status().pulses == got[-1] + 1
 
 
-def test_dropped_reports_are_counted_as_missed(opened: Opened) -> None:
-    emu = _emulator_only(opened.target)
+def test_dropped_reports_are_counted_as_missed(opened_emu: Opened) -> None:
+    opened = opened_emu
+    emu = _emulator(opened.target)
     box = opened.box
     box.set_rate(100.0)
     box.start()
@@ -480,8 +518,9 @@ def test_dropped_reports_are_counted_as_missed(opened: Opened) -> None:
     assert box.stats.missed_reports == 2 and box.stats.rejected_lines == 0
 
 
-def test_timeout_when_the_box_does_not_answer(target: Target) -> None:
-    emu = _emulator_only(target)
+def test_timeout_when_the_box_does_not_answer(emu_target: Target) -> None:
+    target = emu_target
+    emu = _emulator(target)
     with TriggerBox(target.port, timeout_s=0.3) as box:
         emu.delay_replies_s = 1.0
         with pytest.raises(TriggerBoxTimeout) as e:
@@ -563,7 +602,15 @@ def test_protocol_round_trips() -> None:
             assert p.parse_box_line(p.format_reply(reply, seq)) == p.ReplyLine(seq, reply)
     for report in (p.PulseReport(7, 99), p.EventReport("OVERRUN", ("3",))):
         assert p.parse_box_line(p.format_report(report)) == report
-    for cmd in (p.IdQuery(), p.ProtoSet(1), p.RateSet(29_970_000), p.WidthSet(10), p.Start(), p.Start(5), p.Stop()):
+    for cmd in (
+        p.IdQuery(),
+        p.ProtoSet(1),
+        p.RateSet(29_970_000),
+        p.WidthSet(10),
+        p.Start(),
+        p.Start(5),
+        p.Stop(),
+    ):
         assert p.parse_request(p.encode_request(cmd, 9).decode().rstrip("\n")) == p.Request(9, cmd)
     bad = [b"P 1", b"P 1 2 3", b"P -1 2", b"P 1 2\x00", b"#1", b"#123456 T 1", b"T 1e3", b"STATUS running=2",
            b"ID a b", b"\xff", b"WHAT 1", b"P  1 2", b"#1 RATE 30 0"]  # fmt: skip

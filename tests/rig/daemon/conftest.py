@@ -1,0 +1,106 @@
+"""A real daemon process on a free loopback port, on a 2-camera simulated rig."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[3]
+RIG_BIN = str(Path(sys.executable).parent / "rig")
+
+
+@dataclass
+class DaemonProc:
+    proc: subprocess.Popen[bytes]
+    state_dir: Path
+    url: str
+    token: str
+    config: Path
+
+    def client(self, token: str | None = None) -> httpx.Client:
+        t = self.token if token is None else token
+        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {t}"}, timeout=30.0)
+
+    def cli(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+        env = {**os.environ, "RIG_STATE_DIR": str(self.state_dir)}
+        return subprocess.run([RIG_BIN, *args], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def two_camera_config(tmp: Path) -> Path:
+    data = yaml.safe_load((REPO / "configs" / "rigs" / "sim-4cam.yaml").read_text())
+    data["name"] = "sim-2cam-test"
+    data["cameras"] = data["cameras"][:2]
+    path = tmp / "rig.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def start_daemon(config: Path, state_dir: Path, log: Path) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "RIGCAP_CACHE": str(REPO / ".cache")}
+    with log.open("ab") as fh:
+        return subprocess.Popen(
+            [RIG_BIN, "daemon", "--config", str(config), "--state-dir", str(state_dir), "--port", "0",
+             "--sim-clip-frames", "4"],
+            stdout=fh, stderr=subprocess.STDOUT, env=env,
+        )  # fmt: skip
+
+
+def wait_ready(proc: subprocess.Popen[bytes], state_dir: Path, timeout: float = 60.0) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"daemon exited with {proc.returncode}")
+        try:
+            url = json.loads((state_dir / "daemon.json").read_text())["url"]
+            if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
+                return str(url)
+        except (OSError, ValueError, KeyError, httpx.HTTPError):
+            pass
+        time.sleep(0.2)
+    raise TimeoutError("daemon did not come up")
+
+
+def stop_daemon(proc: subprocess.Popen[bytes]) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            return proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return proc.wait(10)
+    return proc.returncode
+
+
+def wait_for(predicate, timeout: float = 60.0, every: float = 0.25):  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(every)
+    raise AssertionError(f"condition not met in {timeout} s (last: {last!r})")
+
+
+@pytest.fixture
+def daemon(tmp_path: Path) -> Iterator[DaemonProc]:
+    config = two_camera_config(tmp_path)
+    state = tmp_path / "state"
+    proc = start_daemon(config, state, tmp_path / "daemon.out")
+    try:
+        url = wait_ready(proc, state)
+        token = (state / "token").read_text().strip()
+        yield DaemonProc(proc, state, url, token, config)
+    finally:
+        stop_daemon(proc)
