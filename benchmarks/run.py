@@ -18,7 +18,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-BENCHMARKS = ["bench_render", "bench_realtime"]
+BENCHMARKS = ["bench_render", "bench_realtime", "bench_sync"]
 
 
 def main(argv: list[str]) -> int:

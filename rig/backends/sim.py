@@ -131,7 +131,10 @@ class SimCamera:
         # a (re)started pipeline: sequence numbers and the device clock session start now
         cfg = cfg.model_copy(update={"stream_start_s": now_rig})
         device = SimDevice(self.camera_id, cfg)
-        trigger = PeriodicTrigger(box.rate_hz) if synced and box is not None else None
+        trigger = None
+        if synced and box is not None:
+            t0, period = self._backend.trigger or (0.0, 1.0 / box.rate_hz)
+            trigger = PeriodicTrigger(1.0 / period, t0_s=t0)
 
         def counted(packet: FramePacket) -> None:
             with self._lock:
@@ -194,8 +197,11 @@ class SimBackend:
         epoch_monotonic: float | None = None,
         clip_frames: int = DEFAULT_CLIP_FRAMES,
         base_dir: Path | None = None,
+        trigger: tuple[float, float] | None = None,
     ) -> None:
         self.rig = rig
+        #: the trigger box's pulse train (rig time of pulse 0, period), when the daemon runs the emulator
+        self.trigger = trigger
         self.epoch = time.monotonic() if epoch_monotonic is None else epoch_monotonic
         self.clip_frames = clip_frames
         self._sim: SimRig | None = None

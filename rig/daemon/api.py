@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import secrets
 import threading
 import time
@@ -24,6 +25,8 @@ from rig.daemon.core import Daemon
 from rig.daemon.state import TransitionError
 from rig.errors import DeviceError, RigError
 
+log = logging.getLogger(__name__)
+
 PREVIEW_MIN_INTERVAL_S = 0.2  # at most 5 previews per second per camera, whatever clients ask
 
 
@@ -32,6 +35,12 @@ class FaultRequest(BaseModel):
 
     kind: Literal["disconnect", "stall", "crash", "hang", "kill"] = Field(description="fault to inject")
     duration_s: float = Field(1.0, gt=0, le=600, description="how long a disconnect or stall lasts")
+
+
+class BoxFaultRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["unplug", "replug"] = Field(description="unplug the built-in trigger box, or plug it back")
 
 
 def create_app(daemon: Daemon, token: str) -> FastAPI:
@@ -88,6 +97,14 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     async def rig_error(request: Request, exc: RigError) -> JSONResponse:
         return JSONResponse({"error": str(exc)}, status_code=409)
 
+    @app.exception_handler(Exception)
+    async def internal(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("internal error serving %s %s", request.method, request.url.path)
+        return JSONResponse(
+            {"error": f"internal error (a bug): {type(exc).__name__}; details in {daemon.state_dir}/logs/daemon.log"},
+            status_code=500,
+        )
+
     @app.get("/healthz", summary="liveness probe (no token needed)")
     def healthz() -> dict[str, Any]:
         return {"ok": True}
@@ -137,6 +154,12 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     )
     def fault(camera_id: str, body: FaultRequest) -> dict[str, Any]:
         return daemon.inject_fault(camera_id, body.kind, body.duration_s)
+
+    @app.post(
+        "/api/trigger-box/fault", dependencies=guarded, summary="unplug the built-in trigger box emulator"
+    )
+    def trigger_box_fault(body: BoxFaultRequest) -> dict[str, Any]:
+        return daemon.trigger_box_fault(body.kind)
 
     @app.get("/api/events/history", dependencies=guarded, summary="events the daemon remembers (no stats)")
     def event_history(since: int = 0) -> list[dict[str, Any]]:

@@ -13,6 +13,7 @@ from rig.config import RigConfig, SimCameraConfig
 from rig.daemon.events import EventBus
 from rig.daemon.state import RigState, StateMachine
 from rig.daemon.supervisor import Supervisor
+from rig.daemon.sync import SyncPipeline
 from rig.errors import DeviceError, RigError
 
 log = logging.getLogger(__name__)
@@ -35,6 +36,9 @@ class Daemon:
         self.machine = StateMachine()
         self.clip_frames = clip_frames
         self.supervisor: Supervisor | None = None
+        self.sync: SyncPipeline | None = None
+        self.box: Any = None  # rig.sync.triggerbox.TriggerBox while streaming with hardware sync
+        self._last_pairing = 0.0
         self._command_lock = threading.Lock()  # one operator command at a time: no interleaved transitions
         self._stop = threading.Event()
         self._stats_thread = threading.Thread(target=self._stats_loop, name="stats", daemon=True)
@@ -48,6 +52,16 @@ class Daemon:
             self.events.publish("state", state=RigState.STARTING.value)
             try:
                 order = self._start_order()
+                box_cfg = self.rig.trigger_box
+                hardware = box_cfg is not None and box_cfg.enabled
+                self.sync = SyncPipeline(
+                    self.rig,
+                    self.events,
+                    hardware,
+                    on_fallback=self._fallback_to_software,
+                    on_stop=self._policy_stop,
+                )
+                trigger = self._start_trigger_box() if hardware else None
                 self.supervisor = Supervisor(
                     self.rig,
                     self.events,
@@ -55,9 +69,12 @@ class Daemon:
                     self.state_dir / "logs",
                     self.clip_frames,
                     self.base_dir,
+                    on_frames=self.sync.add_frames,
+                    trigger=trigger,
                 )
                 self.supervisor.start(order)
             except Exception:
+                self._stop_trigger_box()
                 self.machine.transition(RigState.STOPPING)
                 self.machine.transition(RigState.IDLE)
                 self.events.publish("state", state=RigState.IDLE.value)
@@ -74,10 +91,121 @@ class Daemon:
                 if self.supervisor is not None:
                     self.supervisor.stop()
                     self.supervisor = None
+                self._stop_trigger_box()
             finally:
                 self.machine.transition(RigState.IDLE)
                 self.events.publish("state", state=RigState.IDLE.value)
             return self.status()
+
+    # -- trigger box ------------------------------------------------------------------------------------
+    def _start_trigger_box(self) -> tuple[float, float] | None:
+        """Opens and starts the trigger box (before the cameras: FSYNC inputs need pulses). Returns the pulse
+        train as (rig time of pulse 0, period) for simulated cameras when the box is the built-in emulator."""
+        from rig.sync.triggerbox import TriggerBox, TriggerBoxError
+
+        cfg = self.rig.trigger_box
+        assert cfg is not None
+        box = TriggerBox.from_config(cfg)
+        box.on_pulse = self._on_pulse
+        box.on_lost = self._on_box_lost
+        try:
+            box.open()
+            box.set_rate(cfg.rate_hz)
+            box.set_pulse_width(cfg.pulse_width_us)
+            box.pair_clock(n=12)
+            box.start()
+        except TriggerBoxError as e:
+            box.close()
+            raise DeviceError(f"trigger box on {cfg.port}: {e}") from e
+        self.box = box
+        self._last_pairing = time.monotonic()
+        identity = box.identify()
+        self.events.publish("trigger_box_started", port=box.port, rate_hz=cfg.rate_hz, box=str(identity))
+        if box.emulator is not None and box.emulator.schedule is not None:
+            sched = box.emulator.schedule
+            t0 = sched.host_time_s(0) - self.epoch
+            period = (sched.host_time_s(10_000) - sched.host_time_s(0)) / 10_000
+            return (t0, period)
+        return None
+
+    def _stop_trigger_box(self) -> None:
+        box, self.box = self.box, None
+        if box is None:
+            return
+        from rig.sync.triggerbox import TriggerBoxError
+
+        try:
+            if box.connected:
+                box.stop()
+        except TriggerBoxError as e:
+            log.warning("trigger box stop: %s", e)
+        finally:
+            box.close()
+
+    def _on_pulse(self, pulse: Any) -> None:
+        box, sync = self.box, self.sync
+        if box is None or sync is None:
+            return
+        try:
+            t_host = box.box_to_host_s(pulse.box_time_us)
+        except Exception:  # not paired yet: the line's arrival time is the best estimate
+            t_host = pulse.host_time_s
+        sync.add_pulse(pulse.index, t_host - self.epoch)
+
+    def _on_box_lost(self, error: Exception) -> None:
+        self.events.publish("trigger_box_lost", message=str(error))
+        if self.sync is not None:
+            self.sync.trigger_box_lost(str(error))
+
+    def _fallback_to_software(self) -> None:
+        """Policy fallback_software: cameras free-run, frames are matched by timestamp; an alarm says so."""
+        if self.sync is not None:
+            self.sync.switch_to_software()
+        sup = self.supervisor
+        if sup is not None:
+            for cam in self.rig.cameras:
+                sup.send(cam.id, ("free_run", True))
+        self.events.publish("sync_mode", mode="software", reason="trigger box lost")
+
+    def _policy_stop(self) -> None:
+        """Policy stop: the rig stops streaming (from another thread: this runs on the box's reader)."""
+
+        def stop() -> None:
+            try:
+                self.stop_stream()
+            except RigError as e:
+                log.warning("policy stop: %s", e)
+
+        threading.Thread(target=stop, name="policy-stop", daemon=True).start()
+
+    def _try_reconnect_box(self, box: Any) -> None:
+        """A lost box is retried every few seconds; once back, its clock is paired again. The rig stays on
+        software sync until the next stream start (frames already matched by timestamp are not re-keyed)."""
+        from rig.sync.triggerbox import TriggerBoxError
+
+        try:
+            back = box.reconnect(max_wait_s=0.5)
+            box.pair_clock(n=8)
+        except TriggerBoxError as e:
+            log.info("trigger box still away: %s", e)
+            return
+        self.events.publish(
+            "trigger_box_reconnected",
+            port=back.port,
+            rebooted=back.box_rebooted,
+            message="trigger box is back; stop and start the stream to return to hardware sync",
+        )
+
+    def trigger_box_fault(self, kind: str) -> dict[str, Any]:
+        box = self.box
+        if box is None or box.emulator is None:
+            raise RigError("no built-in trigger box emulator is running (port: sim, while streaming)")
+        if kind == "unplug":
+            box.emulator.unplug()
+        elif kind == "replug":
+            box.emulator.start()
+        self.events.publish("fault_injected", fault=f"trigger_box_{kind}")
+        return {"trigger_box": kind}
 
     def _start_order(self) -> list[str]:
         # the backend decides (Luxonis: FSYNC master first); cameras of different backends keep config order
@@ -129,14 +257,47 @@ class Daemon:
                 c.id: {"kind": c.kind, **cams.get(c.id, {"status": "stopped", "fps": 0.0})}
                 for c in self.rig.cameras
             },
-            "trigger_box": None if self.rig.trigger_box is None else {"port": self.rig.trigger_box.port},
+            "trigger_box": self._box_status(),
+            "sync": self.sync.snapshot() if self.sync is not None and self.supervisor is not None else None,
         }
+
+    def _box_status(self) -> dict[str, Any] | None:
+        cfg = self.rig.trigger_box
+        if cfg is None:
+            return None
+        box = self.box
+        out: dict[str, Any] = {"port": cfg.port, "enabled": cfg.enabled, "connected": False}
+        if box is not None:
+            fit = box.clock_fit
+            stats = box.stats
+            out.update(
+                connected=box.connected,
+                device=box.port,
+                running=box.running,
+                pulses=stats.pulses,
+                missed_reports=stats.missed_reports,
+                clock_residual_us=None if fit is None else round(float(fit.residual_us), 1),
+                clock_drift_ppm=None if fit is None else round(float(fit.drift_ppm), 2),
+            )
+        return out
 
     def _stats_loop(self) -> None:
         while not self._stop.wait(STATS_PERIOD_S):
             sup = self.supervisor
             if sup is None:
                 continue
+            if self.sync is not None:
+                self.sync.poll(time.monotonic() - self.epoch)
+            box = self.box
+            if box is not None and not box.connected and time.monotonic() - self._last_pairing > 5.0:
+                self._last_pairing = time.monotonic()
+                self._try_reconnect_box(box)
+            elif box is not None and box.connected and time.monotonic() - self._last_pairing > 5.0:
+                try:
+                    box.pair_clock(n=8)
+                except Exception as e:  # a lost box is reported through on_lost
+                    log.warning("trigger box re-pairing failed: %s", e)
+                self._last_pairing = time.monotonic()
             snap = sup.snapshot()
             self.events.publish(
                 "stats",

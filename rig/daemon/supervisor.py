@@ -77,6 +77,7 @@ class Supervisor:
         clip_frames: int,
         base_dir: Path | None = None,
         on_frames: Callable[[str, list[dict[str, Any]]], None] | None = None,
+        trigger: tuple[float, float] | None = None,
     ) -> None:
         self.rig = rig
         self.events = events
@@ -85,6 +86,7 @@ class Supervisor:
         self.clip_frames = clip_frames
         self.base_dir = base_dir
         self.on_frames = on_frames
+        self.trigger = trigger  # (rig time of pulse 0, period) of the built-in trigger box, for sim cameras
         self._ctx = mp.get_context("spawn")
         self._lock = threading.RLock()
         self.workers: dict[str, WorkerState] = {c.id: WorkerState(c.id) for c in rig.cameras}
@@ -135,6 +137,7 @@ class Supervisor:
                 child,
                 str(self.log_dir / f"worker-{w.camera_id}.log"),
                 str(self.base_dir) if self.base_dir else "",
+                self.trigger,
             ),
             daemon=True,
         )
@@ -197,7 +200,10 @@ class Supervisor:
                     w.sequence_gaps += meta["sequence"] - w.last_sequence - 1
                 w.last_sequence, w.last_session = meta["sequence"], meta["session"]
             if self.on_frames is not None:
-                self.on_frames(w.camera_id, batch)
+                try:
+                    self.on_frames(w.camera_id, batch)
+                except Exception:  # a sync bug must not stop supervision
+                    log.exception("sync pipeline failed on %s frames", w.camera_id)
         elif kind == "heartbeat":
             w.health = msg[1]
         elif kind == "preview":

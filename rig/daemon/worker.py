@@ -45,12 +45,19 @@ def frame_meta(p: FramePacket) -> dict[str, Any]:
     }
 
 
-def open_camera(rig: RigConfig, camera_id: str, epoch: float, clip_frames: int, base_dir: Path | None) -> Any:
+def open_camera(
+    rig: RigConfig,
+    camera_id: str,
+    epoch: float,
+    clip_frames: int,
+    base_dir: Path | None,
+    trigger: tuple[float, float] | None = None,
+) -> Any:
     spec = rig.camera(camera_id)
     if spec.kind == "sim":
         from rig.backends.sim import SimBackend
 
-        return SimBackend(rig, epoch, clip_frames, base_dir).open(spec)
+        return SimBackend(rig, epoch, clip_frames, base_dir, trigger=trigger).open(spec)
     from rig.backends.registry import backend_class
 
     backend: Any = backend_class(spec.kind)
@@ -65,6 +72,7 @@ def worker_main(
     conn: Connection,
     log_path: str,
     base_dir: str,
+    trigger: tuple[float, float] | None = None,
 ) -> None:
     """Entry point of a camera worker process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon decides when workers stop
@@ -81,7 +89,9 @@ def worker_main(
 
     try:
         rig = RigConfig.model_validate_json(rig_json)
-        camera = open_camera(rig, camera_id, epoch, clip_frames, Path(base_dir) if base_dir else None)
+        camera = open_camera(
+            rig, camera_id, epoch, clip_frames, Path(base_dir) if base_dir else None, trigger
+        )
         camera.configure()
     except Exception as e:  # reported to the supervisor, which restarts with backoff
         log.exception("camera %s failed to open", camera_id)
