@@ -101,7 +101,9 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     async def internal(request: Request, exc: Exception) -> JSONResponse:
         log.exception("internal error serving %s %s", request.method, request.url.path)
         return JSONResponse(
-            {"error": f"internal error (a bug): {type(exc).__name__}; details in {daemon.state_dir}/logs/daemon.log"},
+            {
+                "error": f"internal error (a bug): {type(exc).__name__}; details in {daemon.state_dir}/logs/daemon.log"
+            },
             status_code=500,
         )
 

@@ -9,7 +9,14 @@ from typing import Any
 import pytest
 import yaml
 
-from tests.rig.daemon.conftest import DaemonProc, start_daemon, stop_daemon, two_camera_config, wait_for, wait_ready
+from tests.rig.daemon.conftest import (
+    DaemonProc,
+    start_daemon,
+    stop_daemon,
+    two_camera_config,
+    wait_for,
+    wait_ready,
+)
 
 
 def _daemon(tmp_path: Path, on_loss: str) -> Iterator[DaemonProc]:
@@ -49,7 +56,9 @@ def _kinds(d: DaemonProc) -> list[str]:
 def _synced(d: DaemonProc, sets: int) -> dict[str, Any] | None:
     s = _status(d)
     sync = s.get("sync") or {}
-    if sync.get("complete_sets", 0) >= sets and all(c["status"] == "streaming" for c in s["cameras"].values()):
+    if sync.get("complete_sets", 0) >= sets and all(
+        c["status"] == "streaming" for c in s["cameras"].values()
+    ):
         return s
     return None
 
