@@ -135,40 +135,40 @@ def sim_preview(
 def demo(
     config: ConfigOpt = DEFAULT_RIG,
     out: Annotated[Path, typer.Option(help="output folder")] = Path("out/demo"),
-    frames: Annotated[int, typer.Option(min=1, max=1000, help="frames to render")] = 4,
+    frames: Annotated[int, typer.Option(min=1, max=1000, help="frames of the stage to render")] = 2,
+    stream_seconds: Annotated[float, typer.Option(min=1, max=3600, help="how long to stream")] = 5.0,
     as_json: JsonOpt = False,
 ) -> None:
-    """The main job on a simulated rig. Today: render the stage, write previews and ground truth, report."""
+    """The main job on a simulated rig: render the stage, run the daemon, stream hardware-synced, report."""
     from rig.config import load_rig_config
-    from rig.sim.build import build_world
-    from rig.sim.preview import write_preview
+    from rig.demo import run_demo
 
     rig = load_rig_config(config)
-    world = build_world(rig, base_dir=config.parent)
-    fps = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
-    t0 = time.perf_counter()
-    sheets = write_preview(world, out / "preview", frames, fps, start_s=0.0)
-    elapsed = time.perf_counter() - t0
-    report = {
-        "rig": rig.name,
-        "stages": {
-            "render": {"frames": frames, "seconds": round(elapsed, 2), "sheets": [str(s) for s in sheets]}
-        },
-        "not_yet": ["calibrate", "record", "reconstruct"],
-        "objects": [o.name for o in world.objects],
-    }
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    report = run_demo(
+        rig, config, out, frames, stream_seconds, progress=lambda m: err_console.print(f"[dim]demo:[/] {m}")
+    )
     if as_json:
         print(json.dumps(report, indent=2))
         return
+    render, stream = report["stages"]["render"], report["stages"]["stream"]
+    sync, box = stream["sync"], stream["trigger_box"] or {}
     table = Table(title=f"rig demo: {rig.name}")
     table.add_column("stage")
     table.add_column("result")
-    table.add_row("simulated world", ", ".join(o.name for o in world.objects))
-    table.add_row("render", f"{frames} frame sets x {len(world.cameras)} cameras in {elapsed:.1f} s")
-    table.add_row("previews", f"{out / 'preview'}/sheet_*.png")
-    table.add_row("ground truth", f"{out / 'preview' / 'gt'}/")
-    table.add_row("calibrate / record / reconstruct", "not built yet (issues 3-8)")
+    table.add_row("simulated world", ", ".join(render["objects"]))
+    table.add_row(
+        "render", f"{render['frames']} frame sets x {len(render['cameras'])} cameras in {render['seconds']} s"
+    )
+    table.add_row("previews + ground truth", f"{out / 'preview'}/sheet_*.png, {render['ground_truth']}/")
+    fps = ", ".join(f"{k} {v['fps']:.1f} fps ({v['drops']} drops)" for k, v in stream["cameras"].items())
+    table.add_row("daemon stream", fps)
+    table.add_row(
+        "hardware sync",
+        f"{sync['mode']}: {sync['complete_sets']} complete sets, spread p50 {sync['spread_us_p50'] or 0:.1f} us, "
+        f"p95 {sync['spread_us_p95'] or 0:.1f} us; trigger box clock residual {box.get('clock_residual_us')} us",
+    )
+    table.add_row("live preview", stream["live_preview"])
+    table.add_row("calibrate / record / reconstruct", "not built yet (issues 4-8)")
     console.print(table)
     console.print(f"report: {out / 'report.json'}")
 

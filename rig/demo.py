@@ -1,0 +1,121 @@
+"""The main job on a simulated rig, end to end as far as the project goes today.
+
+1. Render the simulated stage from every camera: contact sheets and ground truth.
+2. Start a real daemon process on a free loopback port, stream every camera hardware-synced by the built-in
+   trigger box (an emulator on a pseudo-terminal), wait for sync sets, take a live preview, stop, shut down.
+
+(Calibrate, record and reconstruct join here as their issues land.)
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from rig.client import DaemonClient
+from rig.config import RigConfig
+from rig.errors import RigError
+from rig.sim.build import build_world
+from rig.sim.preview import write_preview
+
+
+def _wait_ready(proc: subprocess.Popen[bytes], state_dir: Path, timeout_s: float) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RigError(f"the daemon exited with code {proc.returncode}: see {state_dir}/logs/daemon.log")
+        try:
+            url = str(json.loads((state_dir / "daemon.json").read_text())["url"])
+            if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
+                return url
+        except (OSError, ValueError, KeyError, httpx.HTTPError):
+            pass
+        time.sleep(0.2)
+    raise RigError(f"the daemon did not come up in {timeout_s:.0f} s: see {state_dir}/logs/daemon.log")
+
+
+def run_demo(
+    rig: RigConfig,
+    config_path: Path,
+    out: Path,
+    frames: int,
+    stream_s: float = 5.0,
+    progress: Callable[[str], None] = lambda _msg: None,
+) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"rig": rig.name, "stages": {}}
+
+    progress("rendering the simulated stage")
+    world = build_world(rig, base_dir=config_path.parent)
+    fps = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
+    t0 = time.perf_counter()
+    sheets = write_preview(world, out / "preview", frames, fps)
+    report["stages"]["render"] = {
+        "frames": frames,
+        "cameras": [c.camera_id for c in world.cameras],
+        "objects": [o.name for o in world.objects],
+        "seconds": round(time.perf_counter() - t0, 2),
+        "sheets": [str(s) for s in sheets],
+        "ground_truth": str(out / "preview" / "gt"),
+    }
+
+    state_dir = out / "daemon-state"
+    progress("starting the rig daemon")
+    cmd = [sys.executable, "-m", "rig.cli", "daemon", "--config", str(config_path), "--state-dir", str(state_dir),
+           "--port", "0"]  # fmt: skip
+    with (out / "daemon.out").open("wb") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        url = _wait_ready(proc, state_dir, 60.0)
+        client = DaemonClient(url, state_dir, timeout_s=30.0)
+        progress("streaming (first run renders each camera's clip: a minute on 2 cores)")
+        client.post("/api/stream/start")
+        deadline = time.monotonic() + 300.0
+        while time.monotonic() < deadline:
+            status = client.get("/api/status")
+            cams = status["cameras"].values()
+            if all(c["status"] == "streaming" and c["fps"] > 25 for c in cams):
+                break
+            time.sleep(0.5)
+        else:
+            raise RigError(f"cameras did not all stream within 5 minutes: see {state_dir}/logs/")
+        progress(f"streaming for {stream_s:.0f} s")
+        time.sleep(stream_s)
+        status = client.get("/api/status")
+        preview = client.request("GET", f"/api/cameras/{rig.cameras[0].id}/preview.jpg").content
+        (out / f"live_{rig.cameras[0].id}.jpg").write_bytes(preview)
+        client.post("/api/stream/stop")
+        sync = status.get("sync") or {}
+        report["stages"]["stream"] = {
+            "url": url,
+            "seconds": stream_s,
+            "cameras": {
+                k: {"fps": v["fps"], "frames": v["frames"], "drops": v["sequence_gaps"]}
+                for k, v in status["cameras"].items()
+            },
+            "trigger_box": status.get("trigger_box"),
+            "sync": {
+                k: sync.get(k) for k in ("mode", "complete_sets", "spread_us_p50", "spread_us_p95", "alarms")
+            },
+            "live_preview": str(out / f"live_{rig.cameras[0].id}.jpg"),
+        }
+        client.close()
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    report["stages"]["daemon_exit_code"] = proc.returncode
+    report["not_yet"] = ["calibrate", "record", "reconstruct"]
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report

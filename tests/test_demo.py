@@ -1,0 +1,30 @@
+"""`rig demo` end to end: render, a real daemon, hardware-synced streaming, a report."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+
+
+def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
+    rig = Path(sys.executable).parent / "rig"
+    out = tmp_path / "demo"
+    proc = subprocess.run(
+        [str(rig), "demo", "--out", str(out), "--frames", "1", "--stream-seconds", "2", "--json"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    assert report == json.loads((out / "report.json").read_text())
+    assert Path(report["stages"]["render"]["sheets"][0]).is_file()
+    stream = report["stages"]["stream"]
+    assert set(stream["cameras"]) == {"cam0", "cam1", "cam2", "cam3"}
+    assert all(c["fps"] > 25 for c in stream["cameras"].values())
+    assert stream["sync"]["mode"] == "hardware" and stream["sync"]["complete_sets"] > 30
+    assert stream["sync"]["spread_us_p95"] < 1000
+    assert cv2.imread(stream["live_preview"]).shape == (800, 1280, 3)
+    assert report["stages"]["daemon_exit_code"] == 0
