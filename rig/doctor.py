@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import ctypes.util
-import importlib
 import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 from rig.config import OakCameraConfig, RigConfig
 
@@ -21,12 +20,19 @@ def _check(name: str, status: str, detail: str) -> Check:
 
 
 def check_depthai() -> Check:
+    # depthai's logger writes start-up warnings to file descriptor 1: send them to stderr, so `--json` stays JSON
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
     try:
         import depthai
 
         return _check("depthai", "ok", f"depthai {depthai.__version__}")
     except ImportError:
         return _check("depthai", "fail", "depthai is not installed: pip install depthai")
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def check_libusb() -> Check:
@@ -121,20 +127,18 @@ def check_trigger_box(rig: RigConfig) -> Check:
     box = rig.trigger_box
     if box is None or not box.enabled:
         return _check("trigger box", "skip", "no trigger box configured: cameras will use software sync")
-    try:
-        triggerbox = importlib.import_module("rig.sync.triggerbox")
-    except ImportError as e:
-        return _check("trigger box", "fail", f"trigger box driver unavailable: {e}")
-    probe: Any = getattr(triggerbox, "probe", None)
-    if box.port == "sim":
-        return _check("trigger box", "ok", "built-in emulator (port: sim)")
-    if probe is None:
-        return _check("trigger box", "skip", "driver has no probe()")
-    try:
-        info = probe(box.port)
-    except Exception as e:
-        return _check("trigger box", "fail", f"{box.port}: {e}")
-    return _check("trigger box", "ok", ", ".join(f"{k}={v}" for k, v in info.items()))
+    from rig.sync.triggerbox import probe
+
+    info = probe(box.port, baud=box.baud)
+    where = "built-in emulator" if box.port == "sim" else box.port
+    if not info.get("reachable"):
+        return _check("trigger box", "fail", f"{where}: {info.get('error')}")
+    return _check(
+        "trigger box",
+        "ok",
+        f"{where}: {info.get('id')}, protocol {info.get('protocol')}, round trip {info.get('round_trip_ms')} ms, "
+        f"clock residual {info.get('clock_residual_us')} us",
+    )
 
 
 def check_clock_sync(rig: RigConfig) -> Check:

@@ -64,7 +64,8 @@ def load_or_render_clip(
 
     ``make_sim`` builds the world only when a clip must be rendered (loading the body model costs seconds).
     """
-    path = clip_cache_dir() / f"{camera_id}-{_clip_key(rig, camera_id, n_frames, fps)}.npz"
+    # named by content only: cameras that see the same thing (a benchmark's copies) share one clip
+    path = clip_cache_dir() / f"clip-{_clip_key(rig, camera_id, n_frames, fps)}.npz"
     if path.is_file():
         try:
             with np.load(path, allow_pickle=False) as data:

@@ -208,9 +208,17 @@ class Daemon:
         return {"trigger_box": kind}
 
     def _start_order(self) -> list[str]:
-        # the backend decides (Luxonis: FSYNC master first); cameras of different backends keep config order
-        masters = [c.id for c in self.rig.cameras if c.sync_role == "output"]
-        return masters + [c.id for c in self.rig.cameras if c.id not in masters]
+        """The backends decide (Luxonis: FSYNC master first); backends start in the order they first appear."""
+        from rig.backends.registry import backend_class
+        from rig.backends.sim import SimBackend
+
+        order: list[str] = []
+        kinds = list(dict.fromkeys(c.kind for c in self.rig.cameras))
+        for kind in kinds:
+            specs = [c for c in self.rig.cameras if c.kind == kind]
+            backend: Any = SimBackend(self.rig) if kind == "sim" else backend_class(kind)()
+            order += [c.id for c in backend.start_order(specs)]
+        return order
 
     def camera_ids(self) -> list[str]:
         return [c.id for c in self.rig.cameras]
@@ -299,8 +307,10 @@ class Daemon:
                     log.warning("trigger box re-pairing failed: %s", e)
                 self._last_pairing = time.monotonic()
             snap = sup.snapshot()
+            sync = self.sync.snapshot() if self.sync is not None else {}
             self.events.publish(
                 "stats",
+                sync={k: sync.get(k) for k in ("mode", "last_spread_us", "spread_us_p95", "complete_sets")},
                 cameras={
                     k: {
                         "fps": v["fps"],

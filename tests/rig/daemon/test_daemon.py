@@ -190,3 +190,18 @@ def test_cli_without_daemon_says_what_to_do(tmp_path: Path) -> None:
     r = subprocess.run([RIG_BIN, "status"], capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 3
     assert "rig daemon" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_doctor_reports_every_check(tmp_path: Path) -> None:
+    import subprocess
+
+    from tests.rig.daemon.conftest import RIG_BIN
+
+    r = subprocess.run([RIG_BIN, "doctor", "--takes-dir", str(tmp_path), "--json"], capture_output=True, text=True,
+                       timeout=120)  # fmt: skip
+    checks = {c["name"]: c for c in json.loads(r.stdout)}
+    assert {"depthai", "libusb", "free disk", "disk write speed", "trigger box"} <= set(checks)
+    assert checks["libusb"]["status"] == "ok"  # set-up installs libusb-1.0-0
+    assert "MB/s" in checks["disk write speed"]["detail"]
+    assert checks["trigger box"]["status"] == "ok" and "rigcap-trigger-box" in checks["trigger box"]["detail"]
+    assert r.returncode == (1 if any(c["status"] == "fail" for c in checks.values()) else 0)
