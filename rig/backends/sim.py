@@ -109,7 +109,6 @@ class SimCamera:
         self._reconnects = 0
         self._session = -1
         self._clip: Clip | None = None
-        self.free_running = False
 
     @property
     def rate_hz(self) -> float:
@@ -127,7 +126,7 @@ class SimCamera:
         assert self._clip is not None
         now_rig = time.monotonic() - self._epoch
         box = self._rig.trigger_box
-        synced = box is not None and box.enabled and self.spec.sync_role == "input" and not self.free_running
+        synced = box is not None and box.enabled and self.spec.sync_role == "input"
         cfg = device_config(self.spec, self._rig.sim.seed, box.rate_hz if synced and box else None)
         # a (re)started pipeline: sequence numbers and the device clock session start now
         cfg = cfg.model_copy(update={"stream_start_s": now_rig})

@@ -163,8 +163,11 @@ class Daemon:
             self.sync.switch_to_software()
         sup = self.supervisor
         if sup is not None:
+            # workers restarted from now on start free running too
+            cams = [c.model_copy(update={"sync_role": "off"}) for c in sup.rig.cameras]
+            sup.rig = sup.rig.model_copy(update={"cameras": cams})
             for cam in self.rig.cameras:
-                sup.send(cam.id, ("free_run", True))
+                sup.send(cam.id, ("free_run",))
         self.events.publish("sync_mode", mode="software", reason="trigger box lost")
 
     def _policy_stop(self) -> None:

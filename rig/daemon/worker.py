@@ -7,7 +7,7 @@ when the supervisor falls behind, frame reports are dropped and counted, never s
 Protocol over the pipe (tuples; first item the message kind):
   worker -> supervisor: ("ready", info), ("frames", [meta, ...]), ("heartbeat", health), ("preview", jpeg|None),
                         ("error", message), ("fault_ok", kind)
-  supervisor -> worker: ("stop",), ("preview",), ("fault", kind, duration_s), ("free_run", bool)
+  supervisor -> worker: ("stop",), ("preview",), ("fault", kind, duration_s), ("free_run",)
 """
 
 from __future__ import annotations
@@ -144,8 +144,17 @@ def worker_main(
                 elif kind == "fault":
                     _inject(camera, msg[1], float(msg[2]), send)
                 elif kind == "free_run":
+                    # the trigger box is gone: reopen the camera with FSYNC off (free running), for any backend
                     camera.stop()
-                    camera.free_running = bool(msg[1])
+                    cams = [
+                        c.model_copy(update={"sync_role": "off"}) if c.id == camera_id else c
+                        for c in rig.cameras
+                    ]
+                    rig = rig.model_copy(update={"cameras": cams})
+                    camera = open_camera(
+                        rig, camera_id, epoch, clip_frames, Path(base_dir) if base_dir else None
+                    )
+                    camera.configure()
                     camera.start(sink)
             now = time.monotonic()
             if now - last_beat >= HEARTBEAT_S:
