@@ -18,6 +18,7 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[3]
 RIG_BIN = str(Path(sys.executable).parent / "rig")
+CLIP_FRAMES = 4  # frames pre-rendered per simulated camera in daemon tests
 
 
 @dataclass
@@ -51,7 +52,7 @@ def start_daemon(config: Path, state_dir: Path, log: Path) -> subprocess.Popen[b
     with log.open("ab") as fh:
         return subprocess.Popen(
             [RIG_BIN, "daemon", "--config", str(config), "--state-dir", str(state_dir), "--port", "0",
-             "--sim-clip-frames", "4"],
+             "--sim-clip-frames", str(CLIP_FRAMES)],
             stdout=fh, stderr=subprocess.STDOUT, env=env,
         )  # fmt: skip
 
@@ -82,7 +83,7 @@ def stop_daemon(proc: subprocess.Popen[bytes]) -> int:
     return proc.returncode
 
 
-def wait_for(predicate, timeout: float = 60.0, every: float = 0.25):  # type: ignore[no-untyped-def]
+def wait_for(predicate, timeout: float = 120.0, every: float = 0.25):  # type: ignore[no-untyped-def]
     deadline = time.monotonic() + timeout
     last = None
     while time.monotonic() < deadline:
@@ -91,6 +92,28 @@ def wait_for(predicate, timeout: float = 60.0, every: float = 0.25):  # type: ig
             return last
         time.sleep(every)
     raise AssertionError(f"condition not met in {timeout} s (last: {last!r})")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def warm_clip_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Renders the test rig's camera clips once, in this process, before any daemon starts: on a fresh machine
+    each camera worker would otherwise build the body model and render its clip at the same time."""
+    os.environ["RIGCAP_CACHE"] = str(REPO / ".cache")
+    from rig.backends.sim import load_or_render_clip
+    from rig.config import load_rig_config
+    from rig.sim.rigsim import SimRig
+
+    rig = load_rig_config(two_camera_config(tmp_path_factory.mktemp("warm")))
+    sim: list[SimRig] = []
+
+    def make() -> SimRig:
+        if not sim:
+            sim.append(SimRig.from_config(rig))
+        return sim[0]
+
+    rate = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
+    for cam in rig.cameras:
+        load_or_render_clip(rig, make, cam.id, CLIP_FRAMES, rate)
 
 
 @pytest.fixture

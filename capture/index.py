@@ -1,0 +1,63 @@
+"""``index.json``: the sync-set index (trigger index -> per camera frame sequence and log time)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from capture.errors import TakeCorruptError
+from capture.manifest import FORMAT_VERSION, INDEX_NAME, atomic_write_bytes
+
+
+@dataclass(frozen=True, slots=True)
+class IndexEntry:
+    """Where one camera's frame of a sync set lives in its MCAP."""
+
+    sequence: int
+    log_time_ns: int
+
+
+SyncIndex = dict[int, dict[str, IndexEntry]]  # trigger_index -> camera_id -> entry
+
+
+def add_entry(index: SyncIndex, trigger_index: int, camera_id: str, entry: IndexEntry) -> None:
+    index.setdefault(trigger_index, {})[camera_id] = entry
+
+
+def write_index(take_dir: Path, index: SyncIndex, cameras: list[str]) -> None:
+    body = {
+        "format_version": FORMAT_VERSION,
+        "cameras": cameras,
+        "sets": [
+            {
+                "trigger_index": t,
+                "frames": {
+                    c: {"sequence": e.sequence, "log_time_ns": e.log_time_ns}
+                    for c, e in sorted(index[t].items())
+                },
+            }
+            for t in sorted(index)
+        ],
+    }
+    atomic_write_bytes(take_dir / INDEX_NAME, json.dumps(body, indent=1).encode() + b"\n")
+
+
+def read_index(take_dir: Path) -> SyncIndex | None:
+    """Return the index, or None when ``index.json`` is missing (a take that was not closed)."""
+    path = take_dir / INDEX_NAME
+    if not path.exists():
+        return None
+    try:
+        body = json.loads(path.read_text())
+        index: SyncIndex = {}
+        for s in body["sets"]:
+            index[int(s["trigger_index"])] = {
+                c: IndexEntry(int(e["sequence"]), int(e["log_time_ns"])) for c, e in s["frames"].items()
+            }
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise TakeCorruptError(
+            f"{path} is unreadable ({e}): delete it and run recover() to rebuild it from the MCAP files",
+            path=path,
+        ) from e
+    return index
