@@ -25,6 +25,8 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, help="rigcap: mult
 sim_app = typer.Typer(no_args_is_help=True, help="The simulated world: preview the stage, render takes.")
 config_app = typer.Typer(no_args_is_help=True, help="Check configuration files.")
 stream_app = typer.Typer(no_args_is_help=True, help="Start and stop streaming on the daemon.")
+takes_app = typer.Typer(no_args_is_help=True, help="Takes on disk: list, show, verify, recover.")
+app.add_typer(takes_app, name="takes")
 app.add_typer(sim_app, name="sim")
 app.add_typer(config_app, name="config")
 app.add_typer(stream_app, name="stream")
@@ -168,9 +170,124 @@ def demo(
         f"p95 {sync['spread_us_p95'] or 0:.1f} us; trigger box clock residual {box.get('clock_residual_us')} us",
     )
     table.add_row("live preview", stream["live_preview"])
-    table.add_row("calibrate / record / reconstruct", "not built yet (issues 4-8)")
+    take = report["stages"]["sim_take"]
+    table.add_row(
+        "simulated take",
+        f"{take['take']}: {sum(take['frames'].values())} frames, {take['sync_sets']} sync sets, "
+        f"{'verified' if take['verified'] else 'PROBLEMS: ' + '; '.join(take['problems'])}",
+    )
+    table.add_row("calibrate / record via daemon / reconstruct", "not built yet (issues 4-8)")
     console.print(table)
     console.print(f"report: {out / 'report.json'}")
+
+
+@sim_app.command("take")
+def sim_take(
+    config: ConfigOpt = DEFAULT_RIG,
+    scenario: Annotated[
+        str, typer.Option(help="subject (the configured people) or calibration (a carried board)")
+    ] = ("subject"),
+    frames: Annotated[int, typer.Option(min=1, max=100000, help="triggers to render")] = 30,
+    out: Annotated[Path, typer.Option(help="takes folder")] = Path("takes"),
+    take: Annotated[
+        str | None, typer.Option("--take", help="take name (default: sim-<scenario>-<time>)")
+    ] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Write a take straight from the simulated world (with ground truth in gt/), faster than real time."""
+    from rig.config import load_rig_config
+    from rig.sim.simtake import write_sim_take
+
+    if scenario not in ("subject", "calibration"):
+        raise typer.BadParameter(f"scenario must be subject or calibration, got {scenario!r}")
+    rig = load_rig_config(config)
+    name = take or f"sim-{scenario}-{time.strftime('%Y%m%d-%H%M%S')}"
+    t0 = time.perf_counter()
+    manifest = write_sim_take(rig, out, name, scenario, frames, base_dir=config.parent)  # type: ignore[arg-type]
+    elapsed = time.perf_counter() - t0
+    if as_json:
+        print(json.dumps({"take": str(out / name), "seconds": round(elapsed, 2), **manifest.model_dump(mode="json")},
+                         indent=2, default=str))  # fmt: skip
+    else:
+        console.print(f"wrote {out / name}: {sum(manifest.frame_counts.values())} frames from "
+                      f"{len(manifest.cameras)} cameras in {elapsed:.1f} s")  # fmt: skip
+
+
+@takes_app.command("list")
+def takes_list(
+    folder: Annotated[Path, typer.Argument(help="takes folder")] = Path("takes"), as_json: JsonOpt = False
+) -> None:
+    """The takes in a folder, with status and frame counts."""
+    from capture.errors import TakeFormatError
+    from capture.manifest import read_manifest
+
+    rows = []
+    for d in sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []:
+        try:
+            m = read_manifest(d)
+            rows.append({"take": d.name, "status": m.status, "cameras": len(m.cameras),
+                         "frames": sum(m.frame_counts.values()), "drops": m.drops.count, "created": str(m.created)})  # fmt: skip
+        except TakeFormatError as e:
+            rows.append({"take": d.name, "status": f"unreadable: {e}"})
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    table = Table(title=f"takes in {folder}")
+    for col in ("take", "status", "cameras", "frames", "drops", "created"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(
+            *(escape(str(r.get(c, ""))) for c in ("take", "status", "cameras", "frames", "drops", "created"))
+        )
+    console.print(table)
+
+
+@takes_app.command("show")
+def takes_show(take: Annotated[Path, typer.Argument(help="take folder")], as_json: JsonOpt = False) -> None:
+    """A take's manifest."""
+    from capture.manifest import read_manifest
+
+    m = read_manifest(take)
+    data = m.model_dump(mode="json")
+    data.pop("rig_config", None)
+    print(json.dumps(data, indent=2)) if as_json else console.print_json(json.dumps(data))
+
+
+@takes_app.command("verify")
+def takes_verify(take: Annotated[Path, typer.Argument(help="take folder")], as_json: JsonOpt = False) -> None:
+    """Check a take: index, counts against the manifest, drops, sync spread, decodability."""
+    from dataclasses import asdict
+
+    from capture.verify import verify
+
+    report = verify(take)
+    if as_json:
+        print(json.dumps(asdict(report), indent=2, default=str))
+    else:
+        colour = "green" if report.ok else "red"
+        console.print(f"[{colour}]{'ok' if report.ok else 'problems'}[/] {take}: {report.sync_sets} sync sets, "
+                      f"{report.drops} drops")  # fmt: skip
+        for p in report.problems:
+            console.print(f"  - {escape(p)}")
+    raise typer.Exit(0 if report.ok else 1)
+
+
+@takes_app.command("recover")
+def takes_recover(
+    take: Annotated[Path, typer.Argument(help="take folder")], as_json: JsonOpt = False
+) -> None:
+    """Rebuild what a crash left (summaries, index, manifest) and report exactly what was lost."""
+    from dataclasses import asdict
+
+    from capture.recover import recover
+
+    report = recover(take)
+    if as_json:
+        print(json.dumps(asdict(report), indent=2, default=str))
+    else:
+        console.print(f"recovered {take}")
+        for cam, r in report.cameras.items():
+            console.print(f"  {cam}: {escape(str(r))}")
 
 
 # -- the daemon and its clients ------------------------------------------------------------------------------
@@ -341,13 +458,14 @@ def doctor(
 def main() -> None:
     """Console entry point: user errors are one red line and exit 2; bugs keep their traceback and a log path."""
     from calibration.errors import CalibrationError
+    from capture.errors import TakeFormatError
 
     try:
         code = app(standalone_mode=False)
     except RigError as e:
         err_console.print(f"[red]error:[/] {escape(str(e))}")
         sys.exit(int(getattr(e, "exit_code", 2)))
-    except CalibrationError as e:
+    except (CalibrationError, TakeFormatError) as e:
         err_console.print(f"[red]error:[/] {escape(str(e))}")
         sys.exit(2)
     except typer.Exit as e:

@@ -3,8 +3,9 @@
 1. Render the simulated stage from every camera: contact sheets and ground truth.
 2. Start a real daemon process on a free loopback port, stream every camera hardware-synced by the built-in
    trigger box (an emulator on a pseudo-terminal), wait for sync sets, take a live preview, stop, shut down.
+3. Write a short take of the simulated person straight from the world (``rig sim take``) and verify it.
 
-(Calibrate, record and reconstruct join here as their issues land.)
+(Calibration, recording through the daemon and reconstruction join here as their issues land.)
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ def run_demo(
     out: Path,
     frames: int,
     stream_s: float = 5.0,
+    take_frames: int = 6,
     progress: Callable[[str], None] = lambda _msg: None,
 ) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
@@ -116,6 +118,24 @@ def run_demo(
             except subprocess.TimeoutExpired:
                 proc.kill()
     report["stages"]["daemon_exit_code"] = proc.returncode
-    report["not_yet"] = ["calibrate", "record", "reconstruct"]
+
+    progress("writing a short simulated take (offline, with ground truth) and verifying it")
+    from capture.verify import verify
+    from rig.sim.simtake import write_sim_take
+
+    t0 = time.perf_counter()
+    manifest = write_sim_take(
+        rig, out / "takes", "demo-subject", "subject", take_frames, base_dir=config_path.parent
+    )
+    check = verify(out / "takes" / "demo-subject")
+    report["stages"]["sim_take"] = {
+        "take": str(out / "takes" / "demo-subject"),
+        "frames": manifest.frame_counts,
+        "seconds": round(time.perf_counter() - t0, 2),
+        "verified": check.ok,
+        "problems": check.problems,
+        "sync_sets": check.sync_sets,
+    }
+    report["not_yet"] = ["calibrate", "record through the daemon", "reconstruct"]
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report

@@ -28,3 +28,6 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     assert stream["sync"]["spread_us_p95"] < 1000
     assert cv2.imread(stream["live_preview"]).shape == (800, 1280, 3)
     assert report["stages"]["daemon_exit_code"] == 0
+    take = report["stages"]["sim_take"]
+    assert take["verified"], take["problems"]
+    assert take["sync_sets"] == 6 and set(take["frames"]) == {"cam0", "cam1", "cam2", "cam3"}
