@@ -11,11 +11,11 @@ import fcntl
 import json
 import os
 import secrets
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from capture.manifest import atomic_write_bytes
 from rig.errors import RigError
 
 TOKEN_FILE = "token"
@@ -27,18 +27,9 @@ class DaemonRunningError(RigError):
     """Another daemon holds the state directory."""
 
 
-def write_atomic(path: Path, text: str, mode: int = 0o644) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def write_atomic(path: Path, text: str) -> None:
+    """Atomic (temp file, fsync, rename); the file is created 0600, so a token is never readable by others."""
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 @dataclass
@@ -91,7 +82,7 @@ class StateDir:
             if text:
                 return text
         token = secrets.token_urlsafe(32)
-        write_atomic(path, token + "\n", mode=0o600)
+        write_atomic(path, token + "\n")
         return token
 
     def write_address(self, url: str, pid: int) -> None:

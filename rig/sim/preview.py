@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -14,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 import open3d as o3d
 
+from capture.manifest import atomic_write_bytes
 from rig.sim.scene import MeshFrame
 from rig.sim.sensor import U8
 from rig.sim.world import FrameSetTruth, SensorFrame, World
@@ -89,17 +88,9 @@ def merged_mesh(meshes: Sequence[MeshFrame]) -> o3d.geometry.TriangleMesh:
 
 
 def write_json_atomic(path: Path, data: object) -> None:
+    """JSON written atomically (temp file, fsync, rename) through capture's writer helper."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=2)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, json.dumps(data, indent=2).encode("utf-8"))
 
 
 def truth_dict(truth: FrameSetTruth, frame_index: int) -> dict[str, object]:
