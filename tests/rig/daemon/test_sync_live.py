@@ -75,7 +75,8 @@ def test_hardware_sync_sets_are_exact_and_tight(fallback_daemon: DaemonProc) -> 
     assert sync["spread_us_p95"] < 1000
     for cam, fit in sync["clock_fits"].items():
         assert fit["unmatched"] == 0, cam
-        assert fit["matched"] > 90, cam
+        # every one of the >= 90 complete sets holds a matched frame of each camera
+        assert fit["matched"] >= 90, cam
         assert fit["pinned_by"] == "references", cam
 
 
