@@ -23,6 +23,8 @@ from typing import Any
 import httpx
 import yaml
 
+from rig.client import wait_for_daemon
+
 REPO = Path(__file__).resolve().parents[1]
 HZ = os.sysconf("SC_CLK_TCK")
 
@@ -56,10 +58,7 @@ def _daemon_run(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 60
-        while not (state / "daemon.json").exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
-        url = json.loads((state / "daemon.json").read_text())["url"]
+        url = wait_for_daemon(proc, state, 60.0)
         token = (state / "token").read_text().strip()
         c = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
         c.post("/api/stream/start").raise_for_status()

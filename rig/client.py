@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,30 @@ def default_state_dir() -> Path:
     if env:
         return Path(env)
     return Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "rigcap" / "daemon"
+
+
+def wait_for_daemon(proc: subprocess.Popen[bytes], state_dir: Path, timeout_s: float = 60.0) -> str:
+    """Waits until the daemon started as ``proc`` answers /healthz at the address in ``state_dir``; its URL.
+
+    Raises ClientError (exit code 3) if the process exits or does not come up in time.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise ClientError(
+                f"the daemon exited with code {proc.returncode}: see {state_dir}/logs/daemon.log",
+                EXIT_UNREACHABLE,
+            )
+        try:
+            url = str(json.loads((state_dir / "daemon.json").read_text())["url"])
+            if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
+                return url
+        except (OSError, ValueError, KeyError, httpx.HTTPError):
+            pass
+        time.sleep(0.2)
+    raise ClientError(
+        f"the daemon did not come up in {timeout_s:.0f} s: see {state_dir}/logs/daemon.log", EXIT_UNREACHABLE
+    )
 
 
 class DaemonClient:

@@ -19,28 +19,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import httpx
-
-from rig.client import DaemonClient
+from rig.client import DaemonClient, wait_for_daemon
 from rig.config import RigConfig
 from rig.errors import RigError
 from rig.sim.build import build_world
 from rig.sim.preview import write_preview
-
-
-def _wait_ready(proc: subprocess.Popen[bytes], state_dir: Path, timeout_s: float) -> str:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RigError(f"the daemon exited with code {proc.returncode}: see {state_dir}/logs/daemon.log")
-        try:
-            url = str(json.loads((state_dir / "daemon.json").read_text())["url"])
-            if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
-                return url
-        except (OSError, ValueError, KeyError, httpx.HTTPError):
-            pass
-        time.sleep(0.2)
-    raise RigError(f"the daemon did not come up in {timeout_s:.0f} s: see {state_dir}/logs/daemon.log")
 
 
 def run_demo(
@@ -76,7 +59,7 @@ def run_demo(
     with (out / "daemon.out").open("wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
     try:
-        url = _wait_ready(proc, state_dir, 60.0)
+        url = wait_for_daemon(proc, state_dir, 60.0)
         client = DaemonClient(url, state_dir, timeout_s=30.0)
         progress("streaming (first run renders each camera's clip: a minute on 2 cores)")
         client.post("/api/stream/start")

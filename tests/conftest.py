@@ -20,3 +20,15 @@ def real_data_dir() -> Path | None:
         if c and Path(c).is_dir():
             return Path(c)
     return None
+
+
+def two_camera_config(tmp: Path) -> Path:
+    """configs/rigs/sim-4cam.yaml cut to its first two cameras, written to ``tmp/rig.yaml``."""
+    import yaml
+
+    data = yaml.safe_load((REPO / "configs" / "rigs" / "sim-4cam.yaml").read_text())
+    data["name"] = "sim-2cam-test"
+    data["cameras"] = data["cameras"][:2]
+    path = tmp / "rig.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path

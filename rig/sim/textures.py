@@ -89,6 +89,13 @@ def _mix(a: F64, b: F64, w: F64) -> F64:
     return np.asarray(a2 * (1.0 - w[:, None]) + b2 * w[:, None], dtype=np.float64)
 
 
+def _finish(colour: F64, points: F64, weave: Weave | None) -> F32:
+    """The last step of every fabric: the weave's fine shading (if any), clipped to [0, 1], as float32."""
+    if weave is not None:
+        colour = colour * weave.factor(points)[:, None]
+    return np.asarray(np.clip(colour, 0.0, 1.0), dtype=np.float32)
+
+
 def _band(phase: F64, duty: float, softness: float) -> F64:
     """A soft square wave in [0, 1] of a phase in cycles: 1 on the first ``duty`` of each cycle."""
     f = phase - np.floor(phase)
@@ -119,9 +126,7 @@ class Solid:
     def __call__(self, points: F32) -> F32:
         p = np.asarray(points, dtype=np.float64)
         out = np.broadcast_to(self.colour, (p.shape[0], 3)).copy()
-        if self.weave is not None:
-            out *= self.weave.factor(p)[:, None]
-        return np.clip(out, 0.0, 1.0).astype(np.float32)
+        return _finish(out, p, self.weave)
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,9 +151,7 @@ class Stripes:
         a = self.colours[index % n]
         b = self.colours[(index + 1) % n]
         out = a * (1.0 - w[:, None]) + b * w[:, None]
-        if self.weave is not None:
-            out *= self.weave.factor(p)[:, None]
-        return np.asarray(np.clip(out, 0.0, 1.0), dtype=np.float32)
+        return _finish(out, p, self.weave)
 
 
 @dataclass(frozen=True, slots=True)
@@ -165,9 +168,7 @@ class Checks:
         cells = np.floor(p / self.period_m).astype(np.int64)
         odd = (cells.sum(axis=1) % 2).astype(np.float64)
         out = _mix(self.colour_a, self.colour_b, odd)
-        if self.weave is not None:
-            out *= self.weave.factor(p)[:, None]
-        return np.clip(out, 0.0, 1.0).astype(np.float32)
+        return _finish(out, p, self.weave)
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,9 +191,7 @@ class Plaid:
         out = _mix(out, self.colour_b, 0.6 * vertical)
         out = _mix(out, self.colour_b, 0.8 * thin)
         out *= (1.0 - 0.25 * horizontal * vertical)[:, None]
-        if self.weave is not None:
-            out *= self.weave.factor(p)[:, None]
-        return np.clip(out, 0.0, 1.0).astype(np.float32)
+        return _finish(out, p, self.weave)
 
 
 @dataclass(frozen=True, slots=True)
@@ -209,9 +208,7 @@ class Mottled:
         p = np.asarray(points, dtype=np.float64)
         w = 0.5 + 0.5 * self.contrast * self.noise(p)
         out = _mix(self.colour_a, self.colour_b, w)
-        if self.weave is not None:
-            out *= self.weave.factor(p)[:, None]
-        return np.clip(out, 0.0, 1.0).astype(np.float32)
+        return _finish(out, p, self.weave)
 
 
 # --------------------------------------------------------------------------------------------- configs

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -14,7 +13,9 @@ from pathlib import Path
 
 import httpx
 import pytest
-import yaml
+
+from rig.client import wait_for_daemon
+from tests.conftest import two_camera_config
 
 REPO = Path(__file__).resolve().parents[3]
 RIG_BIN = str(Path(sys.executable).parent / "rig")
@@ -38,15 +39,6 @@ class DaemonProc:
         return subprocess.run([RIG_BIN, *args], capture_output=True, text=True, timeout=timeout, env=env)
 
 
-def two_camera_config(tmp: Path) -> Path:
-    data = yaml.safe_load((REPO / "configs" / "rigs" / "sim-4cam.yaml").read_text())
-    data["name"] = "sim-2cam-test"
-    data["cameras"] = data["cameras"][:2]
-    path = tmp / "rig.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
 def start_daemon(config: Path, state_dir: Path, log: Path) -> subprocess.Popen[bytes]:
     env = {**os.environ, "RIGCAP_CACHE": str(REPO / ".cache")}
     with log.open("ab") as fh:
@@ -58,18 +50,7 @@ def start_daemon(config: Path, state_dir: Path, log: Path) -> subprocess.Popen[b
 
 
 def wait_ready(proc: subprocess.Popen[bytes], state_dir: Path, timeout: float = 60.0) -> str:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"daemon exited with {proc.returncode}")
-        try:
-            url = json.loads((state_dir / "daemon.json").read_text())["url"]
-            if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
-                return str(url)
-        except (OSError, ValueError, KeyError, httpx.HTTPError):
-            pass
-        time.sleep(0.2)
-    raise TimeoutError("daemon did not come up")
+    return wait_for_daemon(proc, state_dir, timeout)
 
 
 def stop_daemon(proc: subprocess.Popen[bytes]) -> int:

@@ -7,26 +7,18 @@ import subprocess
 import sys
 from pathlib import Path
 
-import yaml
 from mcap.reader import make_reader
 
 from capture.reader import Take
 from capture.verify import verify
+from tests.conftest import two_camera_config
 
 REPO = Path(__file__).resolve().parents[3]
 RIG = str(Path(sys.executable).parent / "rig")
 
 
-def _two_cams(tmp: Path) -> Path:
-    data = yaml.safe_load((REPO / "configs" / "rigs" / "sim-4cam.yaml").read_text())
-    data["cameras"] = data["cameras"][:2]
-    path = tmp / "rig.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
 def test_calibration_take_is_complete_with_ground_truth(tmp_path: Path) -> None:
-    config = _two_cams(tmp_path)
+    config = two_camera_config(tmp_path)
     r = subprocess.run(
         [RIG, "sim", "take", "--config", str(config), "--scenario", "calibration", "--frames", "3",
          "--out", str(tmp_path / "takes"), "--take", "calib", "--json"],
@@ -58,7 +50,7 @@ def test_calibration_take_is_complete_with_ground_truth(tmp_path: Path) -> None:
 
 def test_bad_take_name_is_refused_clearly(tmp_path: Path) -> None:
     r = subprocess.run(
-        [RIG, "sim", "take", "--config", str(_two_cams(tmp_path)), "--frames", "1", "--out", str(tmp_path),
+        [RIG, "sim", "take", "--config", str(two_camera_config(tmp_path)), "--frames", "1", "--out", str(tmp_path),
          "--take", "../escape"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
