@@ -488,5 +488,17 @@ def main() -> None:
     sys.exit(code if isinstance(code, int) else 0)
 
 
+def _register_command_groups() -> None:
+    """Command groups that live in their own modules (each adds its commands to ``app`` or a sub-app)."""
+    from rig import cli_calibrate, cli_io, cli_reconstruct
+
+    cli_io.register(takes_app)
+    cli_calibrate.register(app)
+    cli_reconstruct.register(app)
+
+
+_register_command_groups()
+
+
 if __name__ == "__main__":
     main()
