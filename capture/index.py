@@ -1,4 +1,4 @@
-"""``index.json``: the sync-set index (trigger index -> per camera frame sequence and log time)."""
+"""``index.json``: the sync-set index (trigger index -> per camera frame record number and log time)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from capture.manifest import FORMAT_VERSION, INDEX_NAME, atomic_write_bytes
 class IndexEntry:
     """Where one camera's frame of a sync set lives in its MCAP."""
 
-    sequence: int
+    record: int  # the frame's number in its camera's MCAP (the MCAP message sequence)
     log_time_ns: int
 
 
@@ -33,8 +33,7 @@ def write_index(take_dir: Path, index: SyncIndex, cameras: list[str]) -> None:
             {
                 "trigger_index": t,
                 "frames": {
-                    c: {"sequence": e.sequence, "log_time_ns": e.log_time_ns}
-                    for c, e in sorted(index[t].items())
+                    c: {"record": e.record, "log_time_ns": e.log_time_ns} for c, e in sorted(index[t].items())
                 },
             }
             for t in sorted(index)
@@ -53,7 +52,7 @@ def read_index(take_dir: Path) -> SyncIndex | None:
         index: SyncIndex = {}
         for s in body["sets"]:
             index[int(s["trigger_index"])] = {
-                c: IndexEntry(int(e["sequence"]), int(e["log_time_ns"])) for c, e in s["frames"].items()
+                c: IndexEntry(int(e["record"]), int(e["log_time_ns"])) for c, e in s["frames"].items()
             }
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise TakeCorruptError(

@@ -86,6 +86,7 @@ def frames_from_messages(
                 colour_data=p.colour or b"",
                 colour_bgr=bgr,
                 depth_mm=depth,
+                record=msg.sequence,
             )
 
 
@@ -154,7 +155,7 @@ class Take:
         for cid in self.camera_ids:
             for fr in self.frames(cid, decode=False):
                 if fr.trigger_index is not None:
-                    add_entry(index, fr.trigger_index, cid, IndexEntry(fr.sequence, fr.log_time_ns))
+                    add_entry(index, fr.trigger_index, cid, IndexEntry(fr.record, fr.log_time_ns))
         return index
 
     def sync_sets(self) -> Iterator[dict[str, Frame]]:
@@ -221,12 +222,12 @@ class Take:
                         ending_at=entry.log_time_ns,
                         log_time_order=False,
                     )
-                    if m.sequence == entry.sequence
+                    if m.sequence == entry.record
                 )
                 for fr in frames_from_messages(camera_id, msgs):
                     return fr
             return None
         for fr in self.frames(camera_id):  # no summary (crashed take): scan
-            if fr.sequence == entry.sequence:
+            if fr.record == entry.record:
                 return fr
         return None

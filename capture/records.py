@@ -52,6 +52,7 @@ class Frame:
     colour_data: bytes  # as stored (encoded)
     colour_bgr: npt.NDArray[np.uint8] | None  # (H, W, 3) decoded JPEG; None for h265 (not decoded here)
     depth_mm: npt.NDArray[np.uint16] | None  # (H, W) uint16 millimetres
+    record: int = -1  # the frame's number in its MCAP file (the MCAP message sequence; what index.json names)
 
     @property
     def colour_decoded(self) -> bool:

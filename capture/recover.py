@@ -11,10 +11,10 @@ from mcap.writer import CompressionType, Writer
 
 from capture.errors import TakeCorruptError, TakeStateError
 from capture.index import IndexEntry, SyncIndex, add_entry, write_index
-from capture.manifest import fsync_dir, read_manifest, write_manifest
+from capture.manifest import DropGap, fsync_dir, read_manifest, write_manifest
 from capture.mcapio import has_summary, scan, topic
 from capture.reader import frames_from_messages
-from capture.writer import CHUNK_SIZE, PROFILE
+from capture.writer import CHUNK_SIZE, PROFILE, CameraSummary
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +72,42 @@ def _rewrite(path: Path, camera_id: str) -> CameraRecovery:
     )
 
 
+def recover_camera(take_dir: Path, camera_id: str) -> tuple[CameraRecovery, CameraSummary]:
+    """Makes one camera's MCAP readable (rewritten when it lacks a summary) and summarises what it holds."""
+    mcap_path = take_dir / f"{camera_id}.mcap"
+    if not mcap_path.exists():
+        orig = mcap_path.with_name(mcap_path.name + ".orig")
+        if orig.exists():  # an earlier recover() was interrupted: start again from the original
+            os.replace(orig, mcap_path)
+        else:
+            raise TakeCorruptError(
+                f"{mcap_path} is missing: nothing to recover for {camera_id}", path=mcap_path
+            )
+    if has_summary(mcap_path):
+        res = scan(mcap_path)
+        result = CameraRecovery(camera_id, False, 0, 0, res.trailing_bytes, res.error)
+    else:
+        result = _rewrite(mcap_path, camera_id)
+    n = 0
+    first: float | None = None
+    last: float | None = None
+    gaps: list[DropGap] = []
+    index: list[tuple[int, IndexEntry]] = []
+    prev: tuple[int, int] | None = None
+    for fr in frames_from_messages(camera_id, iter(scan(mcap_path).messages), decode=False):
+        n += 1
+        first = fr.rig_ts_s if first is None else first
+        if prev is not None and fr.session == prev[0] and fr.sequence > prev[1] + 1:
+            gaps.append(DropGap(camera_id=camera_id, count=fr.sequence - prev[1] - 1, reason="sequence gap",
+                                after_sequence=prev[1], rig_ts_s=last))  # fmt: skip
+        prev, last = (fr.session, fr.sequence), fr.rig_ts_s
+        if fr.trigger_index is not None:
+            index.append((fr.trigger_index, IndexEntry(fr.record, fr.log_time_ns)))
+    if not result.rewritten:
+        result = CameraRecovery(camera_id, False, n, 0, result.trailing_bytes_discarded, result.error)
+    return result, CameraSummary(camera_id, n, first, last, tuple(gaps), tuple(index))
+
+
 def recover(path: Path | str) -> RecoverReport:
     """Rebuild MCAP summaries, ``index.json`` and manifest counts of a take whose writer never closed.
 
@@ -92,32 +128,15 @@ def recover(path: Path | str) -> RecoverReport:
     origs: list[Path] = []
     for cam in m.cameras:
         cid = cam.camera_id
-        mcap_path = take_dir / f"{cid}.mcap"
-        if not mcap_path.exists():
-            orig = mcap_path.with_name(mcap_path.name + ".orig")
-            if orig.exists():  # an earlier recover() was interrupted: start again from the original
-                os.replace(orig, mcap_path)
-            else:
-                raise TakeCorruptError(
-                    f"{mcap_path} is missing: nothing to recover for {cid}", path=mcap_path
-                )
-        if has_summary(mcap_path):
-            res = scan(mcap_path)
-            results[cid] = CameraRecovery(cid, False, 0, 0, res.trailing_bytes, res.error)
-        else:
-            results[cid] = _rewrite(mcap_path, cid)
-            origs.append(mcap_path.with_name(mcap_path.name + ".orig"))
-        n = 0
-        for fr in frames_from_messages(cid, iter(scan(mcap_path).messages), decode=False):
-            n += 1
-            starts.append(fr.rig_ts_s)
-            stops.append(fr.rig_ts_s)
-            if fr.trigger_index is not None:
-                add_entry(index, fr.trigger_index, cid, IndexEntry(fr.sequence, fr.log_time_ns))
-        counts[cid] = n
-        if not results[cid].rewritten:
-            r = results[cid]
-            results[cid] = CameraRecovery(cid, False, n, 0, r.trailing_bytes_discarded, r.error)
+        results[cid], summary = recover_camera(take_dir, cid)
+        if results[cid].rewritten:
+            origs.append(take_dir / f"{cid}.mcap.orig")
+        counts[cid] = summary.count
+        if summary.first_rig_ts_s is not None and summary.last_rig_ts_s is not None:
+            starts.append(summary.first_rig_ts_s)
+            stops.append(summary.last_rig_ts_s)
+        for t, e in summary.index:
+            add_entry(index, t, cid, e)
     write_index(take_dir, index, [c.camera_id for c in m.cameras])
     recovery = {
         cid: {

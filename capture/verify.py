@@ -28,6 +28,7 @@ class VerifyReport:
     take_id: str
     status: str
     problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # worth knowing, not wrong (e.g. recovered after a crash)
     cameras: dict[str, CameraCheck] = field(default_factory=dict)
     drops: int = 0
     sync_sets: int = 0
@@ -47,9 +48,14 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
         return VerifyReport(take_id=Path(str(take)).name, status="unreadable", problems=[str(e)])
     m = t.manifest
     problems: list[str] = []
-    if m.status != "complete":
-        problems.append(
-            f"status is {m.status!r}, not 'complete'" + (": run recover()" if m.status == "recording" else "")
+    notes: list[str] = []
+    if m.status == "recording":
+        problems.append("status is 'recording': the writer never closed the take (a crash?): run recover()")
+    elif m.status == "recovered":
+        lost = {c: r.get("messages_discarded", 0) for c, r in (m.recovery or {}).items()}
+        notes.append(
+            "recovered after a crash; messages of uncommitted frames discarded per camera: "
+            + ", ".join(f"{c} {n}" for c, n in lost.items())
         )
     checks: dict[str, CameraCheck] = {}
     frames_by_cam: dict[str, dict[int, tuple[int, float, int | None]]] = {}
@@ -61,7 +67,7 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
             continue
         res = scan(path)
         frames = list(frames_from_messages(cid, iter(res.messages), decode=False))
-        frames_by_cam[cid] = {f.sequence: (f.log_time_ns, f.rig_ts_s, f.trigger_index) for f in frames}
+        frames_by_cam[cid] = {f.record: (f.log_time_ns, f.rig_ts_s, f.trigger_index) for f in frames}
         summary = has_summary(path)
         if not summary or res.error is not None:
             problems.append(
@@ -74,9 +80,9 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
         picks = sorted({0, len(frames) // 2, len(frames) - 1}) if frames else []
         picks = picks[:sample]
         ok = 0
-        full = {f.sequence: f for f in frames_from_messages(cid, iter(res.messages))} if picks else {}
+        full = {f.record: f for f in frames_from_messages(cid, iter(res.messages))} if picks else {}
         for i in picks:
-            f = full.get(frames[i].sequence)
+            f = full.get(frames[i].record)
             good = f is not None and (
                 (f.colour_format == "h265" and bool(f.colour_data)) or f.colour_bgr is not None
             )
@@ -96,26 +102,27 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
         for ti, entries in index.items():
             rig = []
             for cid, entry in entries.items():
-                got = frames_by_cam.get(cid, {}).get(entry.sequence)
+                got = frames_by_cam.get(cid, {}).get(entry.record)
                 if got is None or got[0] != entry.log_time_ns or got[2] != ti:
                     problems.append(
-                        f"index: trigger {ti} camera {cid} sequence {entry.sequence} not found in the MCAP"
+                        f"index: trigger {ti} camera {cid} frame {entry.record} not found in the MCAP"
                     )
                 else:
                     rig.append(got[1])
-                    seen.add((cid, entry.sequence))
+                    seen.add((cid, entry.record))
             if len(rig) > 1:
                 spreads.append(max(rig) - min(rig))
         for cid, fs in frames_by_cam.items():
             missing = [s for s, v in fs.items() if v[2] is not None and (cid, s) not in seen]
             if missing:
                 problems.append(
-                    f"index: {len(missing)} triggered frames of {cid} are not indexed (first {missing[0]})"
+                    f"index: {len(missing)} triggered frames of {cid} are not indexed (first: frame {missing[0]})"
                 )
     return VerifyReport(
         take_id=m.take_id,
         status=m.status,
         problems=problems,
+        notes=notes,
         cameras=checks,
         drops=m.drops.count,
         sync_sets=0 if index is None else len(index),

@@ -7,6 +7,7 @@ import logging
 import os
 import sys
 import time
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -93,8 +94,52 @@ def _tf_msg(T_world_cam: list[list[float]], camera_id: str, t_ns: int) -> FrameT
     return msg
 
 
-class _CameraFile:
-    """One camera's MCAP writer with its channels and flush bookkeeping."""
+@dataclass(frozen=True, slots=True)
+class CameraSummary:
+    """What one camera's writer wrote, for the take's manifest and sync index."""
+
+    camera_id: str
+    count: int
+    first_rig_ts_s: float | None
+    last_rig_ts_s: float | None
+    gaps: tuple[DropGap, ...]
+    index: tuple[tuple[int, IndexEntry], ...]  # (trigger_index, entry) per triggered frame
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "camera_id": self.camera_id,
+            "count": self.count,
+            "first_rig_ts_s": self.first_rig_ts_s,
+            "last_rig_ts_s": self.last_rig_ts_s,
+            "gaps": [g.model_dump(mode="json") for g in self.gaps],
+            "index": [[t, e.record, e.log_time_ns] for t, e in self.index],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CameraSummary:
+        return cls(
+            camera_id=str(d["camera_id"]),
+            count=int(d["count"]),
+            first_rig_ts_s=d["first_rig_ts_s"],
+            last_rig_ts_s=d["last_rig_ts_s"],
+            gaps=tuple(DropGap.model_validate(g) for g in d["gaps"]),
+            index=tuple((int(t), IndexEntry(int(s), int(n))) for t, s, n in d["index"]),
+        )
+
+
+class CameraWriter:
+    """Writes one camera's MCAP of a take. Not thread-safe: call from one writer thread.
+
+    :class:`TakeWriter` holds one per camera; the daemon runs one in each camera's worker process, next to
+    the device, so frames never cross a process boundary. The MCAP message ``sequence`` is the frame's
+    number in the file (0, 1, 2, ... in write order); the device's own sequence and session are in the
+    frame's meta message. Frames must come in increasing (session, sequence) order; a jump in sequence
+    within a session is recorded as a drop gap.
+
+    Flush policy: the MCAP closes its chunk, flushes and fsyncs once the open chunk holds
+    ``FLUSH_INTERVAL_S`` of rig time or has been open that long in host time (checked on each write, and
+    by :meth:`tick`), or once it passes ``CHUNK_SIZE`` bytes; a crash loses at most that unflushed tail.
+    """
 
     def __init__(self, path: Path, cam: CameraStream, compression: CompressionType) -> None:
         self.path = path
@@ -117,124 +162,74 @@ class _CameraFile:
             topic=topic(cam.camera_id, "meta"), message_encoding="json", schema_id=sid
         )
         self.count = 0
-        self.last_sequence: int | None = None
+        self.last_key: tuple[int, int] | None = None  # (session, sequence) of the last frame written
         self.last_rig_ts_s: float | None = None
         self.first_rig_ts_s: float | None = None
         self.unflushed_since_rig: float | None = None
         self.unflushed_since_host = time.monotonic()
         self.static_written = False
+        self.gaps: list[DropGap] = []
+        self.index: list[tuple[int, IndexEntry]] = []
+        self.bytes_written = 0
+        self.closed = False
+        self._explained = 0  # frames of the next sequence gap already recorded with their reason
 
-    def add(self, kind: str, seq: int, log_ns: int, pub_ns: int, data: bytes) -> None:
+    @classmethod
+    def open(
+        cls, take_dir: Path | str, cam: CameraStream, compression: CompressionType = CompressionType.ZSTD
+    ) -> CameraWriter:
+        """Creates ``<take_dir>/<camera_id>.mcap`` (it must not exist yet)."""
+        validate_take_id(cam.camera_id)
+        path = Path(take_dir) / f"{cam.camera_id}.mcap"
+        try:
+            w = cls(path, cam, compression)
+        except FileExistsError as e:
+            raise TakeExistsError(
+                f"{path} already exists: a camera is written once per take", path=path
+            ) from e
+        fsync_dir(path.parent)
+        return w
+
+    @property
+    def camera_id(self) -> str:
+        return self.cam.camera_id
+
+    def _add(self, kind: str, seq: int, log_ns: int, pub_ns: int, data: bytes) -> None:
         self.writer.add_message(
             self.channels[kind], log_time=log_ns, data=data, publish_time=pub_ns, sequence=seq
         )
+        self.bytes_written += len(data)
 
-    def flush(self) -> None:
-        self.writer.flush()  # type: ignore[no-untyped-call]
-        os.fsync(self.fh.fileno())
-        self.unflushed_since_rig = None
-        self.unflushed_since_host = time.monotonic()
-
-
-class TakeWriter:
-    """Writes one take. Not thread-safe: call from one writer thread.
-
-    Flush policy: each camera's MCAP closes its chunk, flushes and fsyncs once the open chunk holds
-    ``FLUSH_INTERVAL_S`` of rig time or has been open that long in host time (checked on each write),
-    or once it passes ``CHUNK_SIZE`` bytes; a crash loses at most that unflushed tail.
-    """
-
-    def __init__(self, take_dir: Path, manifest: TakeManifest, files: dict[str, _CameraFile]) -> None:
-        self.take_dir = take_dir
-        self._manifest = manifest
-        self._files = files
-        self._gaps: list[DropGap] = []
-        self._index: SyncIndex = {}
-        self._closed = False
-
-    @classmethod
-    def create(
-        cls,
-        takes_dir: Path | str,
-        take_id: str,
-        *,
-        rig_config: dict[str, Any],
-        cameras: list[CameraStream],
-        notes: str = "",
-        calibration: dict[str, Any] | None = None,
-        gt: bool = False,
-        compression: CompressionType = CompressionType.ZSTD,
-    ) -> TakeWriter:
-        validate_take_id(take_id)
-        if not cameras:
-            raise TakeFormatError("a take needs at least one camera: pass cameras=[CameraStream(...), ...]")
-        ids = [c.camera_id for c in cameras]
-        if len(set(ids)) != len(ids):
-            raise TakeFormatError(f"camera ids must be unique, got {ids}: rename the duplicates")
-        for cid in ids:
-            validate_take_id(cid)
-        takes_dir = Path(takes_dir)
-        takes_dir.mkdir(parents=True, exist_ok=True)
-        take_dir = takes_dir / take_id
-        try:
-            take_dir.mkdir()
-        except FileExistsError as e:
-            raise TakeExistsError(
-                f"take {take_id!r} already exists in {takes_dir}: choose another take id", path=take_dir
-            ) from e
-        if gt:
-            (take_dir / GT_DIR_NAME).mkdir()
-        manifest = TakeManifest(
-            take_id=take_id,
-            created=datetime.now(UTC),
-            notes=notes,
-            status="recording",
-            rig_config=rig_config,
-            calibration=calibration,
-            cameras=list(cameras),
-            frame_counts={c: 0 for c in ids},
-            software=software_versions(),
-            gt=GT_DIR_NAME if gt else None,
-        )
-        write_manifest(take_dir, manifest)
-        files = {c.camera_id: _CameraFile(take_dir / f"{c.camera_id}.mcap", c, compression) for c in cameras}
-        fsync_dir(take_dir)
-        log.info("take %s: recording %d cameras to %s", take_id, len(files), take_dir)
-        return cls(take_dir, manifest, files)
-
-    @property
-    def manifest(self) -> TakeManifest:
-        return self._manifest
-
-    def write(self, frame: FrameRecord) -> None:
-        """Append one frame (colour, depth, meta) to its camera's MCAP."""
-        if self._closed:
-            raise TakeStateError(f"take {self._manifest.take_id} is closed: create a new take to record more")
-        f = self._files.get(frame.camera_id)
-        if f is None:
+    def write(self, frame: FrameRecord) -> IndexEntry:
+        """Appends one frame (colour, depth, meta); returns where it lives."""
+        if self.closed:
+            raise TakeStateError(f"{self.path.name} is closed: create a new take to record more")
+        if frame.camera_id != self.camera_id:
             raise TakeFormatError(
-                f"camera {frame.camera_id!r} is not part of this take (cameras: {sorted(self._files)}): "
-                "add it to cameras= at create()"
+                f"frame of camera {frame.camera_id!r} given to the writer of {self.camera_id!r}"
             )
-        if frame.colour_format != f.cam.colour_encoding:
+        if frame.colour_format != self.cam.colour_encoding:
             raise TakeFormatError(
                 f"{frame.camera_id}: frame colour is {frame.colour_format} but the take declares "
-                f"{f.cam.colour_encoding}: fix CameraStream.colour_encoding"
+                f"{self.cam.colour_encoding}: fix CameraStream.colour_encoding"
             )
-        if f.last_sequence is not None and frame.sequence <= f.last_sequence:
+        key = (frame.session, frame.sequence)
+        if self.last_key is not None and key <= self.last_key:
             raise TakeFormatError(
-                f"{frame.camera_id}: sequence {frame.sequence} after {f.last_sequence}: sequences must increase"
+                f"{frame.camera_id}: frame (session {frame.session}, sequence {frame.sequence}) after "
+                f"(session {self.last_key[0]}, sequence {self.last_key[1]}): frames must come in order"
             )
-        if f.last_sequence is not None and frame.sequence > f.last_sequence + 1:
-            self.record_drop(frame.camera_id, frame.sequence - f.last_sequence - 1, "sequence gap")
-        log_ns, pub_ns, seq = ns(frame.rig_ts_s), ns(frame.host_ts_s), frame.sequence
-        if not f.static_written:
-            self._write_static(f, log_ns, pub_ns, seq)
+        if self.last_key is not None and frame.session == self.last_key[0]:
+            self.record_drop(frame.sequence - self.last_key[1] - 1 - self._explained, "sequence gap")
+        self._explained = 0
+        log_ns, pub_ns, seq = ns(frame.rig_ts_s), ns(frame.host_ts_s), self.count
+        if not self.static_written:
+            self._write_static(log_ns, pub_ns, seq)
         img = CompressedImage(
             format=frame.colour_format, frame_id=f"{frame.camera_id}/colour", data=frame.colour_data
         )
         img.timestamp.FromNanoseconds(log_ns)
-        f.add("colour", seq, log_ns, pub_ns, img.SerializeToString())
+        self._add("colour", seq, log_ns, pub_ns, img.SerializeToString())
         if frame.depth_mm is not None:
             d = np.ascontiguousarray(frame.depth_mm)
             if d.dtype != np.uint16 or d.ndim != 2:
@@ -250,7 +245,7 @@ class TakeWriter:
                 data=d.astype("<u2", copy=False).tobytes(),
             )
             raw.timestamp.FromNanoseconds(log_ns)
-            f.add("depth", seq, log_ns, pub_ns, raw.SerializeToString())
+            self._add("depth", seq, log_ns, pub_ns, raw.SerializeToString())
         meta = {
             "sequence": frame.sequence,
             "session": frame.session,
@@ -265,60 +260,235 @@ class TakeWriter:
             "has_depth": frame.depth_mm is not None,
         }
         # meta is written last: it commits the frame (a reader keeps only frames whose meta it saw)
-        f.add("meta", seq, log_ns, pub_ns, json.dumps(meta).encode())
-        f.count += 1
-        f.last_sequence = frame.sequence
-        f.last_rig_ts_s = frame.rig_ts_s
-        if f.first_rig_ts_s is None:
-            f.first_rig_ts_s = frame.rig_ts_s
+        self._add("meta", seq, log_ns, pub_ns, json.dumps(meta).encode())
+        entry = IndexEntry(seq, log_ns)
+        self.count += 1
+        self.last_key = key
+        self.last_rig_ts_s = frame.rig_ts_s
+        if self.first_rig_ts_s is None:
+            self.first_rig_ts_s = frame.rig_ts_s
         if frame.trigger_index is not None:
-            add_entry(self._index, frame.trigger_index, frame.camera_id, IndexEntry(seq, log_ns))
-        if f.unflushed_since_rig is None:
-            f.unflushed_since_rig = frame.rig_ts_s
-        if (
-            frame.rig_ts_s - f.unflushed_since_rig >= FLUSH_INTERVAL_S
-            or time.monotonic() - f.unflushed_since_host >= FLUSH_INTERVAL_S
-        ):
-            f.flush()
+            self.index.append((frame.trigger_index, entry))
+        if self.unflushed_since_rig is None:
+            self.unflushed_since_rig = frame.rig_ts_s
+        if frame.rig_ts_s - self.unflushed_since_rig >= FLUSH_INTERVAL_S:
+            self.flush()
+        else:
+            self.tick()
+        return entry
 
-    def _write_static(self, f: _CameraFile, log_ns: int, pub_ns: int, seq: int) -> None:
-        cid = f.cam.camera_id
-        f.add(
-            "calibration",
-            seq,
-            log_ns,
-            pub_ns,
-            _calibration_msg(f.cam.colour, f"{cid}/colour", log_ns).SerializeToString(),
-        )
-        if f.cam.depth is not None:
-            f.add(
-                "calibration",
-                seq,
-                log_ns,
-                pub_ns,
-                _calibration_msg(f.cam.depth, f"{cid}/depth", log_ns).SerializeToString(),
+    def tick(self) -> None:
+        """Flushes if the open chunk has waited ``FLUSH_INTERVAL_S`` of host time (call when idle too)."""
+        if not self.closed and time.monotonic() - self.unflushed_since_host >= FLUSH_INTERVAL_S:
+            self.flush()
+
+    def _write_static(self, log_ns: int, pub_ns: int, seq: int) -> None:
+        cam, cid = self.cam, self.cam.camera_id
+        calib = _calibration_msg(cam.colour, f"{cid}/colour", log_ns)
+        self._add("calibration", seq, log_ns, pub_ns, calib.SerializeToString())
+        if cam.depth is not None:
+            calib = _calibration_msg(cam.depth, f"{cid}/depth", log_ns)
+            self._add("calibration", seq, log_ns, pub_ns, calib.SerializeToString())
+        if cam.T_world_cam is not None:
+            self._add("tf", seq, log_ns, pub_ns, _tf_msg(cam.T_world_cam, cid, log_ns).SerializeToString())
+        self.static_written = True
+
+    def record_drop(
+        self, count: int, reason: str, rig_ts_s: float | None = None, *, in_sequence_gap: bool = False
+    ) -> None:
+        """Notes that ``count`` frames were lost after the last written frame.
+
+        ``in_sequence_gap``: these frames will show as a gap in the next frame's sequence (the caller dropped
+        them on purpose); the automatic "sequence gap" record then counts only the rest.
+        """
+        if count <= 0:
+            return
+        if in_sequence_gap:
+            self._explained += count
+        last_seq = None if self.last_key is None else self.last_key[1]
+        self.gaps.append(
+            DropGap(
+                camera_id=self.camera_id,
+                count=count,
+                reason=reason,
+                after_sequence=last_seq,
+                rig_ts_s=self.last_rig_ts_s if rig_ts_s is None else rig_ts_s,
             )
-        if f.cam.T_world_cam is not None:
-            f.add("tf", seq, log_ns, pub_ns, _tf_msg(f.cam.T_world_cam, cid, log_ns).SerializeToString())
-        f.static_written = True
+        )
+        log.debug("%s dropped %d frames (%s)", self.camera_id, count, reason)
 
-    def record_drop(self, camera_id: str, count: int, reason: str) -> None:
-        """Note that ``camera_id`` lost ``count`` frames after its last written frame."""
+    @property
+    def dropped(self) -> int:
+        return sum(g.count for g in self.gaps)
+
+    def flush(self) -> None:
+        """Closes the open chunk and fsyncs."""
+        self.writer.flush()  # type: ignore[no-untyped-call]
+        os.fsync(self.fh.fileno())
+        self.unflushed_since_rig = None
+        self.unflushed_since_host = time.monotonic()
+
+    def close(self) -> CameraSummary:
+        """Finishes the MCAP (summary, indexes) and returns what it holds."""
+        if not self.closed:
+            self.closed = True
+            self.writer.finish()  # type: ignore[no-untyped-call]
+            self.fh.flush()
+            os.fsync(self.fh.fileno())
+            self.fh.close()
+        return self.summary()
+
+    def summary(self) -> CameraSummary:
+        return CameraSummary(
+            camera_id=self.camera_id,
+            count=self.count,
+            first_rig_ts_s=self.first_rig_ts_s,
+            last_rig_ts_s=self.last_rig_ts_s,
+            gaps=tuple(self.gaps),
+            index=tuple(self.index),
+        )
+
+
+def create_take(
+    takes_dir: Path | str,
+    take_id: str,
+    *,
+    rig_config: dict[str, Any],
+    cameras: list[CameraStream],
+    notes: str = "",
+    calibration: dict[str, Any] | None = None,
+    gt: bool = False,
+) -> tuple[Path, TakeManifest]:
+    """Creates ``takes_dir/take_id`` with its manifest (status ``recording``); camera files come next."""
+    validate_take_id(take_id)
+    if not cameras:
+        raise TakeFormatError("a take needs at least one camera: pass cameras=[CameraStream(...), ...]")
+    ids = [c.camera_id for c in cameras]
+    if len(set(ids)) != len(ids):
+        raise TakeFormatError(f"camera ids must be unique, got {ids}: rename the duplicates")
+    for cid in ids:
+        validate_take_id(cid)
+    takes_dir = Path(takes_dir)
+    takes_dir.mkdir(parents=True, exist_ok=True)
+    take_dir = takes_dir / take_id
+    try:
+        take_dir.mkdir()
+    except FileExistsError as e:
+        raise TakeExistsError(
+            f"take {take_id!r} already exists in {takes_dir}: choose another take id", path=take_dir
+        ) from e
+    if gt:
+        (take_dir / GT_DIR_NAME).mkdir()
+    manifest = TakeManifest(
+        take_id=take_id,
+        created=datetime.now(UTC),
+        notes=notes,
+        status="recording",
+        rig_config=rig_config,
+        calibration=calibration,
+        cameras=list(cameras),
+        frame_counts={c: 0 for c in ids},
+        software=software_versions(),
+        gt=GT_DIR_NAME if gt else None,
+    )
+    write_manifest(take_dir, manifest)
+    fsync_dir(takes_dir)
+    return take_dir, manifest
+
+
+def finish_take(
+    take_dir: Path,
+    manifest: TakeManifest,
+    summaries: list[CameraSummary],
+    *,
+    status: TakeStatus = "complete",
+    sync_stats: dict[str, Any] | None = None,
+    extra_gaps: list[DropGap] | None = None,
+) -> TakeManifest:
+    """Writes ``index.json`` and the final manifest from every camera's summary (the commit of a take)."""
+    index: SyncIndex = {}
+    for s in summaries:
+        for t, e in s.index:
+            add_entry(index, t, s.camera_id, e)
+    ids = [c.camera_id for c in manifest.cameras]
+    write_index(take_dir, index, ids)
+    by_id = {s.camera_id: s for s in summaries}
+    gaps = [g for s in summaries for g in s.gaps] + list(extra_gaps or [])
+    starts = [s.first_rig_ts_s for s in summaries if s.first_rig_ts_s is not None]
+    stops = [s.last_rig_ts_s for s in summaries if s.last_rig_ts_s is not None]
+    manifest = manifest.model_copy(
+        update={
+            "status": status,
+            "start_rig_ts_s": min(starts) if starts else None,
+            "stop_rig_ts_s": max(stops) if stops else None,
+            "frame_counts": {c: by_id[c].count if c in by_id else 0 for c in ids},
+            "drops": Drops(count=sum(g.count for g in gaps), gaps=gaps),
+            "sync_stats": dict(sync_stats or {}),
+        }
+    )
+    write_manifest(take_dir, manifest)
+    log.info("take %s closed (%s): %s", manifest.take_id, status, manifest.frame_counts)
+    return manifest
+
+
+class TakeWriter:
+    """Writes one whole take from one thread (simulated takes, imports): one :class:`CameraWriter` per
+    camera, then :func:`finish_take`."""
+
+    def __init__(self, take_dir: Path, manifest: TakeManifest, files: dict[str, CameraWriter]) -> None:
+        self.take_dir = take_dir
+        self._manifest = manifest
+        self._files = files
+        self._closed = False
+
+    @classmethod
+    def create(
+        cls,
+        takes_dir: Path | str,
+        take_id: str,
+        *,
+        rig_config: dict[str, Any],
+        cameras: list[CameraStream],
+        notes: str = "",
+        calibration: dict[str, Any] | None = None,
+        gt: bool = False,
+        compression: CompressionType = CompressionType.ZSTD,
+    ) -> TakeWriter:
+        take_dir, manifest = create_take(
+            takes_dir,
+            take_id,
+            rig_config=rig_config,
+            cameras=cameras,
+            notes=notes,
+            calibration=calibration,
+            gt=gt,
+        )
+        files = {c.camera_id: CameraWriter.open(take_dir, c, compression) for c in cameras}
+        log.info("take %s: recording %d cameras to %s", take_id, len(files), take_dir)
+        return cls(take_dir, manifest, files)
+
+    @property
+    def manifest(self) -> TakeManifest:
+        return self._manifest
+
+    def _file(self, camera_id: str) -> CameraWriter:
         f = self._files.get(camera_id)
         if f is None:
             raise TakeFormatError(
-                f"camera {camera_id!r} is not part of this take (cameras: {sorted(self._files)})"
+                f"camera {camera_id!r} is not part of this take (cameras: {sorted(self._files)}): "
+                "add it to cameras= at create()"
             )
-        self._gaps.append(
-            DropGap(
-                camera_id=camera_id,
-                count=count,
-                reason=reason,
-                after_sequence=f.last_sequence,
-                rig_ts_s=f.last_rig_ts_s,
-            )
-        )
-        log.debug("take %s: %s dropped %d frames (%s)", self._manifest.take_id, camera_id, count, reason)
+        return f
+
+    def write(self, frame: FrameRecord) -> None:
+        """Append one frame (colour, depth, meta) to its camera's MCAP."""
+        if self._closed:
+            raise TakeStateError(f"take {self._manifest.take_id} is closed: create a new take to record more")
+        self._file(frame.camera_id).write(frame)
+
+    def record_drop(self, camera_id: str, count: int, reason: str) -> None:
+        """Note that ``camera_id`` lost ``count`` frames after its last written frame."""
+        self._file(camera_id).record_drop(count, reason)
 
     def flush(self) -> None:
         """Close the open chunk of every camera and fsync (the writer also does this every 0.5 s)."""
@@ -332,26 +502,10 @@ class TakeWriter:
         if self._closed:
             raise TakeStateError(f"take {self._manifest.take_id} is already closed")
         self._closed = True
-        for f in self._files.values():
-            f.writer.finish()  # type: ignore[no-untyped-call]
-            f.fh.flush()
-            os.fsync(f.fh.fileno())
-            f.fh.close()
-        write_index(self.take_dir, self._index, list(self._files))
-        starts = [f.first_rig_ts_s for f in self._files.values() if f.first_rig_ts_s is not None]
-        stops = [f.last_rig_ts_s for f in self._files.values() if f.last_rig_ts_s is not None]
-        self._manifest = self._manifest.model_copy(
-            update={
-                "status": status,
-                "start_rig_ts_s": min(starts) if starts else None,
-                "stop_rig_ts_s": max(stops) if stops else None,
-                "frame_counts": {c: f.count for c, f in self._files.items()},
-                "drops": Drops(count=sum(g.count for g in self._gaps), gaps=list(self._gaps)),
-                "sync_stats": dict(sync_stats or {}),
-            }
+        summaries = [f.close() for f in self._files.values()]
+        self._manifest = finish_take(
+            self.take_dir, self._manifest, summaries, status=status, sync_stats=sync_stats
         )
-        write_manifest(self.take_dir, self._manifest)
-        log.info("take %s closed (%s): %s", self._manifest.take_id, status, self._manifest.frame_counts)
         return self._manifest
 
     def __enter__(self) -> TakeWriter:

@@ -25,11 +25,13 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, help="rigcap: mult
 sim_app = typer.Typer(no_args_is_help=True, help="The simulated world: preview the stage, render takes.")
 config_app = typer.Typer(no_args_is_help=True, help="Check configuration files.")
 stream_app = typer.Typer(no_args_is_help=True, help="Start and stop streaming on the daemon.")
+record_app = typer.Typer(no_args_is_help=True, help="Record takes on the daemon (the rig must be streaming).")
 takes_app = typer.Typer(no_args_is_help=True, help="Takes on disk: list, show, verify, recover.")
 app.add_typer(takes_app, name="takes")
 app.add_typer(sim_app, name="sim")
 app.add_typer(config_app, name="config")
 app.add_typer(stream_app, name="stream")
+app.add_typer(record_app, name="record")
 
 console = Console()
 err_console = Console(stderr=True)
@@ -269,6 +271,8 @@ def takes_verify(take: Annotated[Path, typer.Argument(help="take folder")], as_j
                       f"{report.drops} drops")  # fmt: skip
         for p in report.problems:
             console.print(f"  - {escape(p)}")
+        for n in report.notes:
+            console.print(f"  [dim]note: {escape(n)}[/]")
     raise typer.Exit(0 if report.ok else 1)
 
 
@@ -321,10 +325,10 @@ def daemon_cmd(
     )
 
 
-def _client(url: str | None, state_dir: Path | None) -> DaemonClient:
+def _client(url: str | None, state_dir: Path | None, timeout_s: float = 10.0) -> DaemonClient:
     from rig.client import DaemonClient
 
-    return DaemonClient(url, state_dir)
+    return DaemonClient(url, state_dir, timeout_s=timeout_s)
 
 
 def _print_status(status: dict[str, object]) -> None:
@@ -345,6 +349,65 @@ def _print_status(status: dict[str, object]) -> None:
             escape(str(c.get("last_error") or "")),
         )
     console.print(table)
+    rec = status.get("recording")
+    if isinstance(rec, dict):
+        console.print(
+            f"recording [bold]{escape(str(rec['take']))}[/] for {rec['elapsed_s']:.1f} s"
+            + (f" of {rec['duration_s']:.0f} s" if rec.get("duration_s") else "")
+            + f" -> {escape(str(rec['path']))}"
+        )
+
+
+@record_app.command("start")
+def record_start(
+    take: Annotated[str, typer.Option("--take", "-t", help="take name (letters, digits, . _ -)")],
+    duration: Annotated[
+        float | None, typer.Option("--duration", "-d", help="seconds; the take stops by itself")
+    ] = None,
+    notes: Annotated[str, typer.Option("--notes", help="free-form notes stored in the take")] = "",
+    wait: Annotated[
+        bool, typer.Option("--wait", help="with --duration: wait until the take is committed, then show it")
+    ] = False,
+    url: UrlOpt = None,
+    state_dir: StateOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Start recording a take on every camera."""
+    if wait and duration is None:
+        raise RigError("--wait needs --duration (otherwise the take runs until `rig record stop`)")
+    client = _client(url, state_dir, timeout_s=60.0)
+    body: dict[str, object] = {"take": take, "notes": notes}
+    if duration is not None:
+        body["duration_s"] = duration
+    result = client.post("/api/record/start", body)
+    if wait:
+        while result.get("state") == "recording" or (result.get("recording") or {}).get("take") == take:
+            time.sleep(0.5)
+            result = client.get("/api/status")
+        last = result.get("last_take") or {}
+        if as_json:
+            print(json.dumps(last, indent=2))
+        else:
+            console.print(f"take {escape(str(last.get('take')))} committed ({last.get('reason')}): "
+                          f"frames {last.get('frames')}, drops {last.get('drops')} -> {escape(str(last.get('path')))}")  # fmt: skip
+        return
+    if as_json:
+        print(json.dumps(result.get("recording"), indent=2))
+    else:
+        rec = result.get("recording") or {}
+        console.print(f"recording [bold]{escape(take)}[/] -> {escape(str(rec.get('path')))}")
+
+
+@record_app.command("stop")
+def record_stop(url: UrlOpt = None, state_dir: StateOpt = None, as_json: JsonOpt = False) -> None:
+    """Stop the take: every camera drains, the files and the manifest are committed."""
+    result = _client(url, state_dir, timeout_s=120.0).post("/api/record/stop")
+    last = result.get("last_take") or {}
+    if as_json:
+        print(json.dumps(last, indent=2))
+    else:
+        console.print(f"take {escape(str(last.get('take')))} committed: frames {last.get('frames')}, "
+                      f"drops {last.get('drops')} -> {escape(str(last.get('path')))}")  # fmt: skip
 
 
 @app.command()

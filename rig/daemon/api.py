@@ -37,6 +37,14 @@ class FaultRequest(BaseModel):
     duration_s: float = Field(1.0, gt=0, le=600, description="how long a disconnect or stall lasts")
 
 
+class RecordRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    take: str = Field(description="take id: the folder name under the takes dir (letters, digits, . _ -)")
+    duration_s: float | None = Field(None, gt=0, le=24 * 3600, description="stop by itself after this long")
+    notes: str = Field("", max_length=10_000, description="free-form notes stored in the manifest")
+
+
 class BoxFaultRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -132,6 +140,14 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     @app.post("/api/stream/stop", dependencies=guarded, summary="stop streaming")
     def stream_stop() -> dict[str, Any]:
         return daemon.stop_stream()
+
+    @app.post("/api/record/start", dependencies=guarded, summary="start recording a take (rig streaming)")
+    def record_start(body: RecordRequest) -> dict[str, Any]:
+        return daemon.start_record(body.take, body.duration_s, body.notes)
+
+    @app.post("/api/record/stop", dependencies=guarded, summary="stop the take and commit it")
+    def record_stop() -> dict[str, Any]:
+        return daemon.stop_record()
 
     @app.get(
         "/api/cameras/{camera_id}/preview.jpg",

@@ -14,6 +14,7 @@ from rig.daemon.events import EventBus
 from rig.daemon.state import RigState, StateMachine
 from rig.daemon.supervisor import Supervisor
 from rig.daemon.sync import SyncPipeline
+from rig.daemon.takes import TakeSession, finish, route_assignments, start_take
 from rig.errors import DeviceError, RigError
 
 log = logging.getLogger(__name__)
@@ -38,6 +39,8 @@ class Daemon:
         self.supervisor: Supervisor | None = None
         self.sync: SyncPipeline | None = None
         self.box: Any = None  # rig.sync.triggerbox.TriggerBox while streaming with hardware sync
+        self.take: TakeSession | None = None  # the take being recorded
+        self.last_take: dict[str, Any] | None = None  # what the last finished take wrote
         self._last_pairing = 0.0
         self._command_lock = threading.Lock()  # one operator command at a time: no interleaved transitions
         self._stop = threading.Event()
@@ -71,7 +74,9 @@ class Daemon:
                     self.base_dir,
                     on_frames=self.sync.add_frames,
                     trigger=trigger,
+                    on_record=self._on_record,
                 )
+                self.sync.on_assigned = self._on_assigned
                 self.supervisor.start(order)
             except Exception:
                 self._stop_trigger_box()
@@ -85,6 +90,8 @@ class Daemon:
 
     def stop_stream(self) -> dict[str, Any]:
         with self._command_lock:
+            if self.machine.state is RigState.RECORDING:
+                self._finish_take("stream stopped")
             self.machine.transition(RigState.STOPPING)
             self.events.publish("state", state=RigState.STOPPING.value)
             try:
@@ -96,6 +103,135 @@ class Daemon:
                 self.machine.transition(RigState.IDLE)
                 self.events.publish("state", state=RigState.IDLE.value)
             return self.status()
+
+    # -- recording --------------------------------------------------------------------------------------
+    def takes_dir(self) -> Path:
+        d = self.rig.storage.takes_dir
+        return d if d.is_absolute() else (self.base_dir or Path.cwd()) / d
+
+    def start_record(self, take_id: str, duration_s: float | None = None, notes: str = "") -> dict[str, Any]:
+        """Starts a take on every camera (the rig must be streaming); ``duration_s`` ends it by itself."""
+        with self._command_lock:
+            state = self.machine.state
+            if state is RigState.IDLE:
+                raise RigError("the rig is not streaming: `rig stream start` first, then `rig record start`")
+            if state is RigState.RECORDING and self.take is not None:
+                raise RigError(f"already recording take {self.take.take_id!r}: `rig record stop` first")
+            sup, sync = self.supervisor, self.sync
+            if sup is None or sync is None or state is not RigState.STREAMING:
+                raise RigError(f"the rig is {state.value}: wait until it is streaming")
+            box = self.rig.trigger_box
+            hardware = box is not None and box.enabled and sync.monitor.snapshot().mode == "hardware"
+            self.take = start_take(
+                sup,
+                self.events,
+                takes_dir=self.takes_dir(),
+                take_id=take_id,
+                notes=notes,
+                rig_config=self.rig.model_dump(mode="json"),
+                calibration=None,
+                duration_s=duration_s,
+                fps=sync.fps,
+                hardware_sync=hardware,
+                min_free_bytes=int(self.rig.storage.min_free_gb * 1e9),
+                now_rig_s=self.rig_time(),
+                pulses=sync.pulse_train() if hardware else None,
+            )
+            self.machine.transition(RigState.RECORDING)
+            self.events.publish("state", state=RigState.RECORDING.value, take=take_id)
+            if duration_s is not None:
+                threading.Thread(
+                    target=self._stop_after, args=(self.take, duration_s), name="take-timer", daemon=True
+                ).start()
+            return self.status()
+
+    def stop_record(self, reason: str = "operator") -> dict[str, Any]:
+        with self._command_lock:
+            if self.machine.state is not RigState.RECORDING or self.take is None:
+                raise RigError("no take is recording: `rig record start --take NAME` starts one")
+            self._finish_take(reason)
+            return self.status()
+
+    def _finish_take(self, reason: str, stop_rig_s: float | None = None) -> None:
+        """Ends the take (command lock held) at ``stop_rig_s`` (default: now). The rig goes back to
+        streaming. Trigger indices keep flowing to the recorders until they are done."""
+        take = self.take
+        if take is None:
+            return
+        self.events.publish("state", state="finishing_take", take=take.take_id, reason=reason)
+        try:
+            sup = self.supervisor
+            assert sup is not None
+            manifest = finish(
+                sup,
+                self.events,
+                take,
+                now_rig_s=self.rig_time() if stop_rig_s is None else stop_rig_s,
+                sync_stats=self._take_sync_stats(),
+                reason=reason,
+                pulses=self.sync.pulse_train() if self.sync is not None and take.hardware_sync else None,
+            )
+            self.last_take = {
+                "take": manifest.take_id,
+                "path": str(take.take_dir),
+                "reason": reason,
+                "frames": manifest.frame_counts,
+                "drops": manifest.drops.count,
+            }
+        finally:
+            self.take = None
+            self.machine.transition(RigState.STREAMING)
+            self.events.publish("state", state=RigState.STREAMING.value)
+
+    def _stop_after(self, take: TakeSession, duration_s: float) -> None:
+        end = take.started_rig_s + duration_s
+        if self._stop.wait(max(0.0, end - self.rig_time())):
+            return
+        with self._command_lock:
+            if self.take is take:
+                self._finish_take("duration reached", stop_rig_s=end)
+
+    def _on_assigned(self, batches: list[Any]) -> None:
+        take, sup = self.take, self.supervisor
+        if take is not None and sup is not None:
+            route_assignments(sup, take, batches)
+
+    def _on_record(self, camera_id: str, kind: str, payload: Any) -> None:
+        take = self.take
+        if kind == "record_drop":
+            if take is not None:
+                take.drops[camera_id] = take.drops.get(camera_id, 0) + int(payload["count"])
+            self.events.publish(
+                "record_drop", camera=camera_id, count=payload["count"], reason=payload["reason"]
+            )
+        elif kind == "record_disk_low":
+            self.events.publish(
+                "alarm",
+                alarm="disk_low",
+                camera=camera_id,
+                message=f"free space {int(payload) / 1e9:.2f} GB is below storage.min_free_gb: the take stops",
+            )
+            if take is not None:
+                threading.Thread(
+                    target=self._stop_take_async, args=(take, "disk free-space guard"), daemon=True
+                ).start()
+        elif kind == "record_error":
+            self.events.publish("alarm", alarm="record_error", camera=camera_id, message=str(payload))
+
+    def _stop_take_async(self, take: TakeSession, reason: str) -> None:
+        with self._command_lock:
+            if self.take is take:
+                self._finish_take(reason)
+
+    def _take_sync_stats(self) -> dict[str, Any]:
+        if self.sync is None:
+            return {}
+        snap = self.sync.snapshot()
+        return {k: snap.get(k) for k in ("mode", "complete_sets", "incomplete_sets", "spread_us_p50",
+                                         "spread_us_p95", "spread_us_max")}  # fmt: skip
+
+    def rig_time(self) -> float:
+        return time.monotonic() - self.epoch
 
     # -- trigger box ------------------------------------------------------------------------------------
     def _start_trigger_box(self) -> tuple[float, float] | None:
@@ -269,6 +405,9 @@ class Daemon:
                 for c in self.rig.cameras
             },
             "trigger_box": self._box_status(),
+            "recording": None if self.take is None else self.take.info(self.rig_time()),
+            "last_take": self.last_take,
+            "takes_dir": str(self.takes_dir()),
             "sync": self.sync.snapshot() if self.sync is not None and self.supervisor is not None else None,
         }
 
@@ -327,6 +466,9 @@ class Daemon:
 
     def shutdown(self) -> None:
         self._stop.set()
+        if self.take is not None:
+            with self._command_lock:
+                self._finish_take("daemon shutting down")
         if self.supervisor is not None:
             try:
                 self.stop_stream()

@@ -56,6 +56,9 @@ class WorkerState:
     preview: bytes | None = None
     preview_event: threading.Event = field(default_factory=threading.Event)
     gap_started: float | None = None
+    stream: dict[str, Any] | None = None  # the camera's CameraStream (manifest entry), from its ready message
+    reply: tuple[Any, ...] | None = None  # answer to the last request (record start/stop)
+    reply_event: threading.Event = field(default_factory=threading.Event)
 
     def fps(self, now: float) -> float:
         recent = [t for t in self.arrivals if now - t <= 2.0]
@@ -78,6 +81,7 @@ class Supervisor:
         base_dir: Path | None = None,
         on_frames: Callable[[str, list[dict[str, Any]]], None] | None = None,
         trigger: tuple[float, float] | None = None,
+        on_record: Callable[[str, str, Any], None] | None = None,
     ) -> None:
         self.rig = rig
         self.events = events
@@ -86,6 +90,9 @@ class Supervisor:
         self.clip_frames = clip_frames
         self.base_dir = base_dir
         self.on_frames = on_frames
+        self.on_record = (
+            on_record  # (camera_id, kind, payload) for record_drop / record_disk_low / record_error
+        )
         self.trigger = trigger  # (rig time of pulse 0, period) of the built-in trigger box, for sim cameras
         self._ctx = mp.get_context("spawn")
         self._lock = threading.RLock()
@@ -184,6 +191,7 @@ class Supervisor:
             w.last_heartbeat = now
         if kind == "ready":
             w.ready_at = now
+            w.stream = msg[1].get("stream")
             w.status = "streaming"
             gap = None if w.gap_started is None else round(now - w.gap_started, 3)
             self.events.publish("camera_streaming", camera=w.camera_id, pid=msg[1]["pid"], gap_s=gap)
@@ -214,6 +222,14 @@ class Supervisor:
             self.events.publish("camera_error", camera=w.camera_id, message=msg[1])
         elif kind == "fault_ok":
             self.events.publish("fault_injected", camera=w.camera_id, fault=msg[1])
+        elif kind in ("record_started", "record_failed", "record_closed"):
+            w.reply = msg
+            w.reply_event.set()
+        elif kind in ("record_drop", "record_disk_low", "record_error") and self.on_record is not None:
+            try:
+                self.on_record(w.camera_id, kind, msg[1])
+            except Exception:
+                log.exception("recording callback failed on %s %s", w.camera_id, kind)
 
     def _check(self, now: float) -> None:
         with self._lock:
@@ -262,6 +278,25 @@ class Supervisor:
                 return True
             except (BrokenPipeError, OSError):
                 return False
+
+    def request_all(
+        self, messages: dict[str, tuple[Any, ...]], timeout_s: float
+    ) -> dict[str, tuple[Any, ...] | None]:
+        """Sends each camera its message at once, then waits for every reply (None: not streaming, or no
+        answer in ``timeout_s``)."""
+        sent: dict[str, bool] = {}
+        for cid, msg in messages.items():
+            w = self.workers[cid]
+            w.reply_event.clear()
+            w.reply = None
+            sent[cid] = self.send(cid, msg)
+        deadline = time.monotonic() + timeout_s
+        out: dict[str, tuple[Any, ...] | None] = {}
+        for cid in messages:
+            w = self.workers[cid]
+            ok = sent[cid] and w.reply_event.wait(max(0.0, deadline - time.monotonic()))
+            out[cid] = w.reply if ok else None
+        return out
 
     def preview(self, camera_id: str, timeout_s: float = 2.0) -> bytes | None:
         w = self.workers[camera_id]

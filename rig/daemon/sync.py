@@ -36,6 +36,8 @@ class SyncPipeline:
         on_fallback: Callable[[], None] | None = None,
         on_stop: Callable[[], None] | None = None,
     ) -> None:
+        #: called (under the pipeline's lock) with every batch of frames that got their trigger index
+        self.on_assigned: Callable[[list[AssignedBatch]], None] | None = None
         box = rig.trigger_box
         self.fps = box.rate_hz if box is not None and box.enabled else rig.cameras[0].fps
         ids = [c.id for c in rig.cameras]
@@ -56,6 +58,8 @@ class SyncPipeline:
         )
         self.last_set: SyncSet | None = None
         self.pulses = 0
+        self._first_pulse: tuple[int, float] | None = None
+        self._last_pulse: tuple[int, float] | None = None
 
     def _alarm(self, alarm: SyncAlarm) -> None:
         self.events.publish(
@@ -68,6 +72,11 @@ class SyncPipeline:
         )
 
     def _feed(self, batches: list[AssignedBatch]) -> None:
+        if self.on_assigned is not None and batches:
+            try:
+                self.on_assigned(batches)
+            except Exception:  # recording must never break sync
+                log.exception("on_assigned failed")
         sets = self.assembler.push_batches(batches)
         if sets:
             self.last_set = sets[-1]
@@ -76,6 +85,9 @@ class SyncPipeline:
     def add_pulse(self, index: int, t_rig_s: float) -> None:
         with self._lock:
             self.pulses += 1
+            if self._first_pulse is None:
+                self._first_pulse = (index, t_rig_s)
+            self._last_pulse = (index, t_rig_s)
             self._feed(self.assigner.add_pulses([index], [t_rig_s], now_host_s=t_rig_s))
 
     def add_frames(self, camera_id: str, metas: list[dict[str, Any]]) -> None:
@@ -92,6 +104,15 @@ class SyncPipeline:
         )
         with self._lock:
             self._feed([self.assigner.push(batch)])
+
+    def pulse_train(self) -> tuple[float, float] | None:
+        """(rig time of pulse 0, period) from the pulses seen so far; None before two pulses."""
+        with self._lock:
+            a, b = self._first_pulse, self._last_pulse
+        if a is None or b is None or b[0] <= a[0]:
+            return None
+        period = (b[1] - a[1]) / (b[0] - a[0])
+        return (b[1] - b[0] * period, period)
 
     def poll(self, now_rig_s: float) -> None:
         with self._lock:

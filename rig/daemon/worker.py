@@ -6,8 +6,16 @@ when the supervisor falls behind, frame reports are dropped and counted, never s
 
 Protocol over the pipe (tuples; first item the message kind):
   worker -> supervisor: ("ready", info), ("frames", [meta, ...]), ("heartbeat", health), ("preview", jpeg|None),
-                        ("error", message), ("fault_ok", kind)
-  supervisor -> worker: ("stop",), ("preview",), ("fault", kind, duration_s), ("free_run",)
+                        ("error", message), ("fault_ok", kind),
+                        ("record_started", take_dir) | ("record_failed", message), ("record_closed", summary),
+                        ("record_drop", {count, reason}), ("record_disk_low", free_bytes), ("record_error", message)
+  supervisor -> worker: ("stop",), ("preview",), ("fault", kind, duration_s), ("free_run",),
+                        ("record_start", take_dir, fps, hardware_sync, min_free_bytes, start_rig_s),
+                        ("record_stop", stop_rig_s),
+                        ("assign", [(session, sequence, trigger_index, t_rig_s), ...])
+
+While a take records, the camera's frames go to a :class:`rig.daemon.recorder.CameraRecorder` in this process
+(they never cross the pipe); only their timestamps go to the daemon, which sends trigger indices back.
 """
 
 from __future__ import annotations
@@ -23,7 +31,10 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from capture.manifest import CameraStream
+from rig import __version__
 from rig.config import RigConfig
+from rig.daemon.recorder import CameraRecorder, camera_stream
 from rig.packets import FramePacket
 
 log = logging.getLogger(__name__)
@@ -101,16 +112,28 @@ def worker_main(
     outbox: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=600)
     dropped = 0
     latest_jpeg: list[bytes | None] = [None]
+    recorder: CameraRecorder | None = None
+    stream = _stream_info(rig, camera_id, camera)
 
     def sink(packet: FramePacket) -> None:
         nonlocal dropped
         latest_jpeg[0] = packet.colour_jpeg
+        rec = recorder
+        if rec is not None:
+            rec.offer(packet)
         try:
             outbox.put_nowait(frame_meta(packet))
         except queue.Full:
             dropped += 1
 
     stop = threading.Event()
+
+    def finish_take(rec: CameraRecorder, stop_rig_s: float | None) -> None:
+        nonlocal recorder
+        summary = rec.stop(stop_rig_s).to_dict()
+        if recorder is rec:
+            recorder = None
+        send(("record_closed", summary))
 
     def sender() -> None:
         while not stop.is_set():
@@ -128,7 +151,16 @@ def worker_main(
                     stop.set()
 
     calibration = camera.factory_calibration()
-    send(("ready", {"pid": os.getpid(), "calibration": calibration.source if calibration else None}))
+    send(
+        (
+            "ready",
+            {
+                "pid": os.getpid(),
+                "calibration": calibration.source if calibration else None,
+                "stream": stream.model_dump(mode="json"),
+            },
+        )
+    )
     camera.start(sink)
     threading.Thread(target=sender, name="sender", daemon=True).start()
     last_beat = 0.0
@@ -143,6 +175,35 @@ def worker_main(
                     send(("preview", latest_jpeg[0]))
                 elif kind == "fault":
                     _inject(camera, msg[1], float(msg[2]), send)
+                elif kind == "assign":
+                    if recorder is not None:
+                        recorder.assign(msg[1])
+                elif kind == "record_start":
+                    if recorder is not None:
+                        send(("record_failed", f"{camera_id} is already recording {recorder.take_dir.name}"))
+                    else:
+                        try:
+                            recorder = CameraRecorder(
+                                Path(msg[1]),
+                                stream,
+                                fps=float(msg[2]),
+                                hardware_sync=bool(msg[3]),
+                                min_free_bytes=int(msg[4]),
+                                send=send,
+                                start_rig_s=float(msg[5]),
+                            )
+                            send(("record_started", msg[1]))
+                        except Exception as e:  # e.g. the file exists, the disk is gone
+                            log.exception("%s: cannot start recording", camera_id)
+                            send(("record_failed", f"{type(e).__name__}: {e}"))
+                elif kind == "record_stop":
+                    # drained on a thread: this loop must keep taking trigger indices and beating meanwhile
+                    if recorder is None:
+                        send(("record_closed", None))
+                    else:
+                        threading.Thread(
+                            target=finish_take, args=(recorder, msg[1]), name="finish-take", daemon=True
+                        ).start()
                 elif kind == "free_run":
                     # the trigger box is gone: reopen the camera with FSYNC off (free running), for any backend
                     camera.stop()
@@ -160,6 +221,8 @@ def worker_main(
             if now - last_beat >= HEARTBEAT_S:
                 health = asdict(camera.health())
                 health["reports_dropped"] = dropped
+                if recorder is not None:
+                    health["recording"] = recorder.stats()
                 send(("heartbeat", health))
                 last_beat = now
     except (EOFError, BrokenPipeError, OSError):
@@ -167,6 +230,22 @@ def worker_main(
     finally:
         stop.set()
         camera.stop()
+        if recorder is not None and not recorder.stopped:  # the daemon is gone: finish the file properly
+            recorder.stop()
+
+
+def _stream_info(rig: RigConfig, camera_id: str, camera: Any) -> CameraStream:
+    spec = rig.camera(camera_id)
+    calib = camera.factory_calibration()
+    device_id = getattr(spec, "device_id", "") or (f"SIM-{camera_id}" if spec.kind == "sim" else "")
+    firmware = f"rigcap-sim {__version__}" if spec.kind == "sim" else str(getattr(camera, "firmware", ""))
+    return camera_stream(
+        spec,
+        calib.colour if calib is not None else None,
+        calib.depth_aligned if calib is not None else None,
+        device_id,
+        firmware,
+    )
 
 
 def _inject(camera: Any, kind: str, duration_s: float, send: Any) -> None:

@@ -191,5 +191,6 @@ def test_recover_after_crash(tmp_path: Path) -> None:
             assert make_reader(fh).get_summary() is not None
     assert len(list(take.sync_sets())) >= N
     after = verify(crashed)
-    assert [p for p in after.problems if "status" not in p] == []
+    assert after.ok, after.problems
+    assert any("recovered after a crash" in n for n in after.notes)
     w.close()
