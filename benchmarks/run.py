@@ -18,7 +18,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-BENCHMARKS = ["bench_render", "bench_realtime", "bench_sync", "bench_daemon"]
+BENCHMARKS = ["bench_render", "bench_realtime", "bench_sync", "bench_daemon", "bench_io", "bench_record"]
 
 
 def main(argv: list[str]) -> int:

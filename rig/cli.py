@@ -26,7 +26,9 @@ sim_app = typer.Typer(no_args_is_help=True, help="The simulated world: preview t
 config_app = typer.Typer(no_args_is_help=True, help="Check configuration files.")
 stream_app = typer.Typer(no_args_is_help=True, help="Start and stop streaming on the daemon.")
 record_app = typer.Typer(no_args_is_help=True, help="Record takes on the daemon (the rig must be streaming).")
-takes_app = typer.Typer(no_args_is_help=True, help="Takes on disk: list, show, verify, recover.")
+takes_app = typer.Typer(
+    no_args_is_help=True, help="Takes on disk: list, show, verify, recover, import, export."
+)
 app.add_typer(takes_app, name="takes")
 app.add_typer(sim_app, name="sim")
 app.add_typer(config_app, name="config")
@@ -172,13 +174,20 @@ def demo(
         f"p95 {sync['spread_us_p95'] or 0:.1f} us; trigger box clock residual {box.get('clock_residual_us')} us",
     )
     table.add_row("live preview", stream["live_preview"])
+    rec = report["stages"]["record"]
+    table.add_row(
+        "recorded take (daemon)",
+        f"{rec['take']}: {rec['seconds']:.0f} s, frames {rec['frames']}, {rec['drops']} drops, "
+        f"{rec['sync_sets']} sync sets (spread max {rec['sync_spread_max_us']} us), "
+        f"{'verified' if rec['verified'] else 'PROBLEMS: ' + '; '.join(rec['problems'])}",
+    )
     take = report["stages"]["sim_take"]
     table.add_row(
         "simulated take",
         f"{take['take']}: {sum(take['frames'].values())} frames, {take['sync_sets']} sync sets, "
         f"{'verified' if take['verified'] else 'PROBLEMS: ' + '; '.join(take['problems'])}",
     )
-    table.add_row("calibrate / record via daemon / reconstruct", "not built yet (issues 4-8)")
+    table.add_row("calibrate / reconstruct", "not in the demo yet (issues 5-8)")
     console.print(table)
     console.print(f"report: {out / 'report.json'}")
 
@@ -308,6 +317,10 @@ def daemon_cmd(
     sim_clip_frames: Annotated[
         int, typer.Option(min=1, max=600, help="frames pre-rendered per simulated camera")
     ] = 8,
+    takes_dir: Annotated[
+        Path | None,
+        typer.Option("--takes-dir", help="where takes go (default: the config's storage.takes_dir)"),
+    ] = None,
 ) -> None:
     """Run the rig daemon in the foreground (SIGTERM or Ctrl-C stops it cleanly)."""
     from rig.client import default_state_dir
@@ -315,6 +328,10 @@ def daemon_cmd(
     from rig.daemon.main import run_daemon
 
     rig = load_rig_config(config)
+    if takes_dir is not None:
+        rig = rig.model_copy(
+            update={"storage": rig.storage.model_copy(update={"takes_dir": takes_dir.resolve()})}
+        )
     run_daemon(
         rig,
         state_dir or default_state_dir(),

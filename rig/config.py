@@ -220,10 +220,15 @@ class TriggerBoxConfig(Frozen):
 
 class StorageConfig(Frozen):
     takes_dir: Path = Field(
-        Path("takes"), description="folder for takes (relative to the daemon's working dir)"
+        Path("takes"), description="folder for takes (relative to the rig config file's folder)"
     )
     min_free_gb: float = Field(
         5.0, ge=0, description="stop a take cleanly before free space falls below this"
+    )
+    compression: Literal["lz4", "zstd", "none"] = Field(
+        "lz4",
+        description="MCAP chunk compression of recorded takes: lz4 costs the least CPU per camera (depth "
+        "compresses to ~55%); zstd writes ~20% less at ~1.5x the CPU; none for the fastest disks",
     )
 
 

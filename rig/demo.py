@@ -3,9 +3,11 @@
 1. Render the simulated stage from every camera: contact sheets and ground truth.
 2. Start a real daemon process on a free loopback port, stream every camera hardware-synced by the built-in
    trigger box (an emulator on a pseudo-terminal), wait for sync sets, take a live preview, stop, shut down.
-3. Write a short take of the simulated person straight from the world (``rig sim take``) and verify it.
+3. Record a short take through the daemon (every camera's worker writes its MCAP) and verify it.
+4. Write a short take of the simulated person straight from the world (``rig sim take``, with ground truth)
+   and verify it.
 
-(Calibration, recording through the daemon and reconstruction join here as their issues land.)
+(Calibration and reconstruction join here as their issues land.)
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ def run_demo(
     frames: int,
     stream_s: float = 5.0,
     take_frames: int = 6,
+    record_s: float = 3.0,
     progress: Callable[[str], None] = lambda _msg: None,
 ) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
@@ -55,7 +58,7 @@ def run_demo(
     state_dir = out / "daemon-state"
     progress("starting the rig daemon")
     cmd = [sys.executable, "-m", "rig.cli", "daemon", "--config", str(config_path), "--state-dir", str(state_dir),
-           "--port", "0"]  # fmt: skip
+           "--port", "0", "--takes-dir", str(out / "takes")]  # fmt: skip
     with (out / "daemon.out").open("wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
     try:
@@ -77,6 +80,7 @@ def run_demo(
         status = client.get("/api/status")
         preview = client.request("GET", f"/api/cameras/{rig.cameras[0].id}/preview.jpg").content
         (out / f"live_{rig.cameras[0].id}.jpg").write_bytes(preview)
+        report["stages"]["record"] = _record(client, out / "takes", record_s, progress)
         client.post("/api/stream/stop")
         sync = status.get("sync") or {}
         report["stages"]["stream"] = {
@@ -119,6 +123,39 @@ def run_demo(
         "problems": check.problems,
         "sync_sets": check.sync_sets,
     }
-    report["not_yet"] = ["calibrate", "record through the daemon", "reconstruct"]
+    report["not_yet"] = ["calibrate", "reconstruct"]
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def _record(
+    client: DaemonClient, takes_dir: Path, seconds: float, progress: Callable[[str], None]
+) -> dict[str, Any]:
+    """Records ``seconds`` of every camera through the daemon, waits for the commit, verifies the take."""
+    from capture.verify import verify
+
+    take_id = time.strftime("demo-%Y%m%d-%H%M%S")
+    progress(f"recording take {take_id} through the daemon for {seconds:.0f} s")
+    client.post("/api/record/start", {"take": take_id, "duration_s": seconds, "notes": "rig demo"})
+    deadline = time.monotonic() + seconds + 60.0
+    while time.monotonic() < deadline:
+        status = client.get("/api/status")
+        if status["state"] != "recording" and (status.get("last_take") or {}).get("take") == take_id:
+            break
+        time.sleep(0.5)
+    else:
+        raise RigError(f"take {take_id} did not finish in time: see the daemon's logs")
+    last = status["last_take"]
+    check = verify(takes_dir / take_id)
+    return {
+        "take": last["path"],
+        "seconds": seconds,
+        "frames": last["frames"],
+        "drops": last["drops"],
+        "verified": check.ok,
+        "problems": check.problems,
+        "sync_sets": check.sync_sets,
+        "sync_spread_max_us": None
+        if check.sync_spread_max_s is None
+        else round(check.sync_spread_max_s * 1e6, 1),
+    }

@@ -28,6 +28,10 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     assert stream["sync"]["spread_us_p95"] < 1000
     assert cv2.imread(stream["live_preview"]).shape == (800, 1280, 3)
     assert report["stages"]["daemon_exit_code"] == 0
+    rec = report["stages"]["record"]
+    assert rec["verified"], rec["problems"]
+    assert rec["drops"] == 0 and set(rec["frames"].values()) == {90}  # 3 s at 30 fps, every camera
+    assert rec["sync_sets"] == 90 and rec["sync_spread_max_us"] < 1000
     take = report["stages"]["sim_take"]
     assert take["verified"], take["problems"]
     assert take["sync_sets"] == 6 and set(take["frames"]) == {"cam0", "cam1", "cam2", "cam3"}

@@ -136,6 +136,7 @@ class Daemon:
                 min_free_bytes=int(self.rig.storage.min_free_gb * 1e9),
                 now_rig_s=self.rig_time(),
                 pulses=sync.pulse_train() if hardware else None,
+                compression=self.rig.storage.compression,
             )
             self.machine.transition(RigState.RECORDING)
             self.events.publish("state", state=RigState.RECORDING.value, take=take_id)

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mcap.writer import CompressionType
+
 from calibration.camera import PinholeRadtan
 from capture.manifest import CameraStream, StreamIntrinsics
 from capture.records import FrameRecord
@@ -32,6 +34,7 @@ QUEUE_S = 2.0  # frames of queue per camera, in seconds of video
 ASSIGN_WAIT_S = 1.0  # longest a frame waits for its trigger index before it is written without one
 DISK_CHECK_S = 0.25
 REPORT_S = 0.5  # drop reports to the daemon are batched this often
+COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 NOMINAL_HFOV_DEG = 69.0  # OAK colour cameras, when a device gives no calibration
 
 
@@ -82,6 +85,7 @@ class CameraRecorder:
         min_free_bytes: int,
         send: Callable[[tuple[Any, ...]], None],
         start_rig_s: float = float("-inf"),
+        compression: str = "lz4",
         queue_s: float = QUEUE_S,
         assign_wait_s: float = ASSIGN_WAIT_S,
     ) -> None:
@@ -92,7 +96,7 @@ class CameraRecorder:
         self.assign_wait_s = assign_wait_s
         self._send = send
         self.capacity = max(4, round(queue_s * fps))
-        self.writer = CameraWriter.open(take_dir, stream)
+        self.writer = CameraWriter.open(take_dir, stream, COMPRESSION[compression])
         self.take_dir = take_dir
         self._queue: collections.deque[_Queued] = collections.deque()
         self._assigned: dict[tuple[int, int], tuple[int, float]] = {}

@@ -85,6 +85,7 @@ def start_take(
     min_free_bytes: int,
     now_rig_s: float,
     pulses: tuple[float, float] | None,
+    compression: str = "lz4",
 ) -> TakeSession:
     """Creates the take and starts every camera's recorder; on any failure nothing is left recording."""
     try:
@@ -117,7 +118,7 @@ def start_take(
     session = TakeSession(take_id, take_dir, manifest, now_rig_s, duration_s, fps, hardware_sync)
     start_rig_s = window_edge(now_rig_s + START_DELAY_S, pulses)
     session.started_rig_s = start_rig_s
-    msg = ("record_start", str(take_dir), fps, hardware_sync, min_free_bytes, start_rig_s)
+    msg = ("record_start", str(take_dir), fps, hardware_sync, min_free_bytes, start_rig_s, compression)
     replies = supervisor.request_all({c.camera_id: msg for c in streams}, START_TIMEOUT_S)
     failures: dict[str, str] = {}
     for cid, reply in replies.items():
