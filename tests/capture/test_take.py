@@ -194,3 +194,55 @@ def test_recover_after_crash(tmp_path: Path) -> None:
     assert after.ok, after.problems
     assert any("recovered after a crash" in n for n in after.notes)
     w.close()
+
+
+def test_h265_colour_and_a_rebuilt_index(tmp_path: Path) -> None:
+    """H.265 access units are stored as the device sent them; a take whose index.json is gone still works."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(3)
+    cam = stream("cam1").model_copy(update={"colour_encoding": "h265"})
+    w = TakeWriter.create(tmp_path, "hevc", rig_config={}, cameras=[cam])
+    units = [b"\x00\x00\x00\x01\x40\x01" + bytes(rng.integers(0, 255, 200, dtype=np.uint8)) for _ in range(5)]
+    for i, unit in enumerate(units):
+        rec, _ = frame("cam1", i, rng)
+        w.write(replace(rec, colour_format="h265", colour_data=unit))
+    with pytest.raises(TakeFormatError, match="declares h265"):
+        w.write(frame("cam1", 5, rng)[0])  # a JPEG frame into an H.265 stream
+    w.close()
+    take_dir = tmp_path / "hevc"
+    got = list(Take.open(take_dir).frames("cam1"))
+    assert [f.colour_data for f in got] == units
+    assert all(f.colour_format == "h265" and f.colour_bgr is None for f in got)
+    assert verify(take_dir).ok
+    (take_dir / "index.json").unlink()
+    report = verify(take_dir)
+    assert not report.ok and any("index.json is missing" in p for p in report.problems)
+    take = Take.open(take_dir)
+    assert take.trigger_indices() == [0, 1, 2, 3, 4]  # rebuilt by scanning
+    assert take.sync_set(3)["cam1"].colour_data == units[3]
+
+
+def test_session_restart_and_explained_gaps(tmp_path: Path) -> None:
+    """A reconnect restarts the device's sequence; frames dropped on purpose are not called device drops."""
+    from dataclasses import replace
+
+    from capture.writer import CameraWriter
+
+    rng = np.random.default_rng(4)
+    cw = CameraWriter.open(tmp_path, stream("cam1"))
+    for i in (0, 1, 2):
+        cw.write(frame("cam1", i, rng)[0])
+    cw.record_drop(2, "writer queue full (disk too slow)", in_sequence_gap=True)
+    cw.write(frame("cam1", 6, rng)[0])  # 3, 4, 5 missing: 2 explained, 1 a device drop
+    with pytest.raises(TakeFormatError, match="must come in order"):
+        cw.write(frame("cam1", 6, rng)[0])
+    rec = replace(frame("cam1", 7, rng)[0], session=2, sequence=0)
+    cw.write(rec)  # new session: sequence restarts, no automatic gap
+    summary = cw.close()
+    assert [(g.count, g.reason) for g in summary.gaps] == [
+        (2, "writer queue full (disk too slow)"),
+        (1, "sequence gap"),
+    ]
+    assert summary.count == 5 and [t for t, _ in summary.index] == [0, 1, 2, 6, 7]
+    assert [e.record for _, e in summary.index] == [0, 1, 2, 3, 4]
