@@ -14,7 +14,7 @@ from rig.daemon.events import EventBus
 from rig.daemon.state import RigState, StateMachine
 from rig.daemon.supervisor import Supervisor
 from rig.daemon.sync import SyncPipeline
-from rig.daemon.takes import TakeSession, finish, route_assignments, start_take
+from rig.daemon.takes import TakeSession, finish, route_assignments, route_set_keys, start_take
 from rig.errors import DeviceError, RigError
 
 log = logging.getLogger(__name__)
@@ -77,6 +77,7 @@ class Daemon:
                     on_record=self._on_record,
                 )
                 self.sync.on_assigned = self._on_assigned
+                self.sync.on_sets = self._on_sets
                 self.supervisor.start(order)
             except Exception:
                 self._stop_trigger_box()
@@ -196,6 +197,11 @@ class Daemon:
         take, sup = self.take, self.supervisor
         if take is not None and sup is not None:
             route_assignments(sup, take, batches)
+
+    def _on_sets(self, sets: list[Any]) -> None:
+        take, sup = self.take, self.supervisor
+        if take is not None and sup is not None:
+            route_set_keys(sup, take, sets)
 
     def _on_record(self, camera_id: str, kind: str, payload: Any) -> None:
         take = self.take

@@ -31,7 +31,7 @@ from rig.packets import FramePacket
 log = logging.getLogger(__name__)
 
 QUEUE_S = 2.0  # frames of queue per camera, in seconds of video
-ASSIGN_WAIT_S = 1.0  # longest a frame waits for its trigger index before it is written without one
+ASSIGN_WAIT_S = 1.0  # longest a frame waits for its trigger index / set key before it is written without one
 DISK_CHECK_S = 0.25
 REPORT_S = 0.5  # drop reports to the daemon are batched this often
 COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
@@ -253,7 +253,7 @@ class CameraRecorder:
         head = self._queue[0]
         key = (head.packet.session, head.packet.sequence)
         got = self._assigned.pop(key, None)
-        if got is None and self.hardware_sync:
+        if got is None:  # its trigger index (hardware sync) or sync-set key (software sync) is on its way
             waited = time.monotonic() - head.offered
             if waited < self.assign_wait_s:
                 return None

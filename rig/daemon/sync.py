@@ -38,6 +38,8 @@ class SyncPipeline:
     ) -> None:
         #: called (under the pipeline's lock) with every batch of frames that got their trigger index
         self.on_assigned: Callable[[list[AssignedBatch]], None] | None = None
+        #: called (under the pipeline's lock) with every batch of sync sets the assembler emits
+        self.on_sets: Callable[[list[SyncSet]], None] | None = None
         box = rig.trigger_box
         self.fps = box.rate_hz if box is not None and box.enabled else rig.cameras[0].fps
         ids = [c.id for c in rig.cameras]
@@ -79,8 +81,16 @@ class SyncPipeline:
                 log.exception("on_assigned failed")
         sets = self.assembler.push_batches(batches)
         if sets:
-            self.last_set = sets[-1]
-            self.monitor.observe_many(sets)
+            self._emit(sets)
+
+    def _emit(self, sets: list[SyncSet]) -> None:
+        self.last_set = sets[-1]
+        if self.on_sets is not None:
+            try:
+                self.on_sets(sets)
+            except Exception:
+                log.exception("on_sets failed")
+        self.monitor.observe_many(sets)
 
     def add_pulse(self, index: int, t_rig_s: float) -> None:
         with self._lock:
@@ -119,8 +129,7 @@ class SyncPipeline:
             self._feed(self.assigner.poll(now_rig_s))
             sets = self.assembler.poll(now_rig_s)
             if sets:
-                self.last_set = sets[-1]
-                self.monitor.observe_many(sets)
+                self._emit(sets)
 
     def trigger_box_lost(self, reason: str) -> None:
         with self._lock:
@@ -132,7 +141,7 @@ class SyncPipeline:
             self._feed(self.assigner.set_hardware(False))
             sets = self.assembler.set_mode("software")
             if sets:
-                self.monitor.observe_many(sets)
+                self._emit(sets)
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:

@@ -139,7 +139,10 @@ def start_take(
 
 
 def route_assignments(supervisor: Supervisor, session: TakeSession, batches: list[AssignedBatch]) -> None:
-    """Sends each recording camera the trigger indices (and fitted rig times) of its frames."""
+    """Sends each recording camera the trigger indices (and fitted rig times) of its frames (hardware sync;
+    with software sync the frames' indices are their sync-set keys: :func:`route_set_keys`)."""
+    if not session.hardware_sync:
+        return
     for b in batches:
         cid = b.camera_id
         if cid not in session.recording or len(b) == 0:
@@ -166,6 +169,19 @@ def window_edge(t_rig_s: float, pulses: tuple[float, float] | None) -> float:
     t0, period = pulses
     k = math.floor((t_rig_s - t0) / period + 1e-6)
     return t0 + (k + 0.5) * period
+
+
+def route_set_keys(supervisor: Supervisor, session: TakeSession, sets: list[Any]) -> None:
+    """Software sync (no trigger box): the sync-set key of each frame is its index in the take."""
+    if session.hardware_sync:
+        return
+    pairs: dict[str, list[tuple[int, int, int, float]]] = {}
+    for st in sets:
+        for cid, f in st.frames.items():
+            if cid in session.recording:
+                pairs.setdefault(cid, []).append((f.session, f.sequence, int(st.key), float(f.t_mid_rig_s)))
+    for cid, p in pairs.items():
+        supervisor.send(cid, ("assign", p))
 
 
 def _stop_recorders(supervisor: Supervisor, session: TakeSession, stop_rig_s: float) -> list[CameraSummary]:

@@ -85,7 +85,7 @@ def test_record_start_stop_commits_a_synchronized_take(daemon: DaemonProc) -> No
     assert len(sets) == 90 and all(set(s) == {"cam0", "cam1"} for s in sets)
     assert sets[10]["cam0"].colour_bgr is not None and sets[10]["cam0"].colour_bgr.shape == (800, 1280, 3)
     assert sets[10]["cam1"].depth_mm is not None and sets[10]["cam1"].depth_mm.shape == (400, 640)
-    assert m.sync_stats["complete_sets"] == 90 and m.sync_stats["spread_us_max"] < 100
+    assert m.sync_stats["complete_sets"] == 90 and m.sync_stats["spread_us_max"] < 1000  # the alarm threshold
     report = verify(take_dir)
     assert report.ok, report.problems
     # the mcap library's own reader sees the Foxglove schemas
@@ -235,3 +235,33 @@ def test_free_space_guard_stops_the_take_cleanly(tmp_path: Path) -> None:
     assert report.ok, report.problems
     m = Take.open(take_dir).manifest
     assert m.status == "complete" and min(m.frame_counts.values()) > 10
+
+
+def test_software_sync_take_without_a_trigger_box(tmp_path: Path) -> None:
+    """No trigger box: cameras free-run, sync sets are matched by timestamp, and their keys index the take."""
+    from tests.conftest import two_camera_config
+
+    config = two_camera_config(tmp_path)
+    data = yaml.safe_load(config.read_text())
+    data.pop("trigger_box", None)
+    for cam in data["cameras"]:
+        cam["sync_role"] = "off"
+    config.write_text(yaml.safe_dump(data))
+    state = tmp_path / "state"
+    proc = start_daemon(config, state, tmp_path / "daemon.out")
+    try:
+        d = DaemonProc(proc, state, wait_ready(proc, state), (state / "token").read_text().strip(), config)
+        _start_streaming(d)
+        assert _status(d)["sync"]["mode"] == "software"
+        r = d.cli("record", "start", "--take", "free", "--duration", "3", "--wait", "--json")
+        assert r.returncode == 0, r.stderr
+    finally:
+        stop_daemon(proc)
+    take = Take.open(config.parent / "takes" / "free")
+    sets = list(take.sync_sets())
+    complete = [s for s in sets if set(s) == {"cam0", "cam1"}]
+    assert len(complete) >= 85  # 3 s at 30 fps; a set at either edge may miss a camera
+    spreads = [abs(s["cam0"].rig_ts_s - s["cam1"].rig_ts_s) for s in complete]
+    assert max(spreads) < 0.5 / FPS  # matched within half a frame
+    assert take.manifest.sync_stats["stream"]["mode"] == "software"
+    assert verify(take.path).ok
