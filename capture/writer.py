@@ -94,6 +94,11 @@ def _tf_msg(T_world_cam: list[list[float]], camera_id: str, t_ns: int) -> FrameT
     return msg
 
 
+def part_path(take_dir: Path, camera_id: str, part: int) -> Path:
+    """File of one camera's part: ``<cam>.mcap`` for part 0, ``<cam>.part<k>.mcap`` after a worker restart."""
+    return take_dir / (f"{camera_id}.mcap" if part == 0 else f"{camera_id}.part{part}.mcap")
+
+
 @dataclass(frozen=True, slots=True)
 class CameraSummary:
     """What one camera's writer wrote, for the take's manifest and sync index."""
@@ -176,11 +181,16 @@ class CameraWriter:
 
     @classmethod
     def open(
-        cls, take_dir: Path | str, cam: CameraStream, compression: CompressionType = CompressionType.ZSTD
+        cls,
+        take_dir: Path | str,
+        cam: CameraStream,
+        compression: CompressionType = CompressionType.ZSTD,
+        part: int = 0,
     ) -> CameraWriter:
-        """Creates ``<take_dir>/<camera_id>.mcap`` (it must not exist yet)."""
+        """Creates ``<take_dir>/<camera_id>.mcap`` (it must not exist yet), or with ``part`` k >= 1 the
+        continuation ``<camera_id>.part<k>.mcap`` a restarted worker writes (merged when the take closes)."""
         validate_take_id(cam.camera_id)
-        path = Path(take_dir) / f"{cam.camera_id}.mcap"
+        path = part_path(Path(take_dir), cam.camera_id, part)
         try:
             w = cls(path, cam, compression)
         except FileExistsError as e:

@@ -14,7 +14,7 @@ from rig.daemon.events import EventBus
 from rig.daemon.state import RigState, StateMachine
 from rig.daemon.supervisor import Supervisor
 from rig.daemon.sync import SyncPipeline
-from rig.daemon.takes import TakeSession, finish, route_assignments, route_set_keys, start_take
+from rig.daemon.takes import TakeSession, continue_take, finish, route_assignments, route_set_keys, start_take
 from rig.errors import DeviceError, RigError
 
 log = logging.getLogger(__name__)
@@ -75,6 +75,7 @@ class Daemon:
                     on_frames=self.sync.add_frames,
                     trigger=trigger,
                     on_record=self._on_record,
+                    on_ready=self._on_camera_ready,
                 )
                 self.sync.on_assigned = self._on_assigned
                 self.sync.on_sets = self._on_sets
@@ -197,6 +198,11 @@ class Daemon:
         take, sup = self.take, self.supervisor
         if take is not None and sup is not None:
             route_assignments(sup, take, batches)
+
+    def _on_camera_ready(self, camera_id: str) -> None:
+        take, sup = self.take, self.supervisor
+        if take is not None and sup is not None:
+            continue_take(sup, self.events, take, camera_id)
 
     def _on_sets(self, sets: list[Any]) -> None:
         take, sup = self.take, self.supervisor

@@ -86,6 +86,7 @@ class CameraRecorder:
         send: Callable[[tuple[Any, ...]], None],
         start_rig_s: float = float("-inf"),
         compression: str = "lz4",
+        part: int = 0,
         queue_s: float = QUEUE_S,
         assign_wait_s: float = ASSIGN_WAIT_S,
     ) -> None:
@@ -96,7 +97,7 @@ class CameraRecorder:
         self.assign_wait_s = assign_wait_s
         self._send = send
         self.capacity = max(4, round(queue_s * fps))
-        self.writer = CameraWriter.open(take_dir, stream, COMPRESSION[compression])
+        self.writer = CameraWriter.open(take_dir, stream, COMPRESSION[compression], part=part)
         self.take_dir = take_dir
         self._queue: collections.deque[_Queued] = collections.deque()
         self._assigned: dict[tuple[int, int], tuple[int, float]] = {}

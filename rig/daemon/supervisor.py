@@ -82,6 +82,7 @@ class Supervisor:
         on_frames: Callable[[str, list[dict[str, Any]]], None] | None = None,
         trigger: tuple[float, float] | None = None,
         on_record: Callable[[str, str, Any], None] | None = None,
+        on_ready: Callable[[str], None] | None = None,
     ) -> None:
         self.rig = rig
         self.events = events
@@ -90,9 +91,9 @@ class Supervisor:
         self.clip_frames = clip_frames
         self.base_dir = base_dir
         self.on_frames = on_frames
-        self.on_record = (
-            on_record  # (camera_id, kind, payload) for record_drop / record_disk_low / record_error
-        )
+        #: (camera_id, kind, payload) for record_drop / record_disk_low / record_error
+        self.on_record = on_record
+        self.on_ready = on_ready  # (camera_id) whenever a worker (re)started and is streaming
         self.trigger = trigger  # (rig time of pulse 0, period) of the built-in trigger box, for sim cameras
         self._ctx = mp.get_context("spawn")
         self._lock = threading.RLock()
@@ -196,6 +197,11 @@ class Supervisor:
             gap = None if w.gap_started is None else round(now - w.gap_started, 3)
             self.events.publish("camera_streaming", camera=w.camera_id, pid=msg[1]["pid"], gap_s=gap)
             w.gap_started = None
+            if self.on_ready is not None:
+                try:
+                    self.on_ready(w.camera_id)
+                except Exception:
+                    log.exception("on_ready failed for %s", w.camera_id)
         elif kind == "frames":
             batch: list[dict[str, Any]] = msg[1]
             for meta in batch:

@@ -51,6 +51,9 @@ class TakeSession:
     drops: dict[str, int] = field(default_factory=dict)
     stop_reason: str | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
+    min_free_bytes: int = 0
+    compression: str = "lz4"
+    parts: dict[str, int] = field(default_factory=dict)  # camera -> its current part (0: no restart yet)
 
     def info(self, now_rig_s: float) -> dict[str, Any]:
         return {
@@ -115,10 +118,11 @@ def start_take(
         notes=notes,
         calibration=calibration,
     )
-    session = TakeSession(take_id, take_dir, manifest, now_rig_s, duration_s, fps, hardware_sync)
+    session = TakeSession(take_id, take_dir, manifest, now_rig_s, duration_s, fps, hardware_sync,
+                          min_free_bytes=min_free_bytes, compression=compression)  # fmt: skip
     start_rig_s = window_edge(now_rig_s + START_DELAY_S, pulses)
     session.started_rig_s = start_rig_s
-    msg = ("record_start", str(take_dir), fps, hardware_sync, min_free_bytes, start_rig_s, compression)
+    msg = ("record_start", str(take_dir), fps, hardware_sync, min_free_bytes, start_rig_s, compression, 0)
     replies = supervisor.request_all({c.camera_id: msg for c in streams}, START_TIMEOUT_S)
     failures: dict[str, str] = {}
     for cid, reply in replies.items():
@@ -136,6 +140,22 @@ def start_take(
         )
     events.publish("record_started", take=take_id, path=str(take_dir), duration_s=duration_s)
     return session
+
+
+def continue_take(supervisor: Supervisor, events: EventBus, session: TakeSession, camera_id: str) -> None:
+    """A camera's worker came back during the take: it records on, into the camera's next part file (merged
+    into ``<cam>.mcap`` when the take is committed)."""
+    if camera_id not in session.recording:
+        return
+    part = session.parts.get(camera_id, 0) + 1
+    session.parts[camera_id] = part
+    msg = ("record_start", str(session.take_dir), session.fps, session.hardware_sync, session.min_free_bytes,
+           float("-inf"), session.compression, part)  # fmt: skip
+    if supervisor.send(camera_id, msg):
+        events.publish("record_resumed", camera=camera_id, take=session.take_id, part=part)
+    else:
+        events.publish("alarm", alarm="record_camera_lost", camera=camera_id,
+                       message=f"{camera_id} is back but could not resume recording {session.take_id}")  # fmt: skip
 
 
 def route_assignments(supervisor: Supervisor, session: TakeSession, batches: list[AssignedBatch]) -> None:
@@ -207,22 +227,26 @@ def finish(
 ) -> TakeManifest:
     """Stops every recorder and commits the take; cameras that lost their worker are recovered from disk."""
     stop_rig_s = window_edge(now_rig_s, pulses)
-    summaries = {s.camera_id: s for s in _stop_recorders(supervisor, session, stop_rig_s)}
+    live = {s.camera_id: s for s in _stop_recorders(supervisor, session, stop_rig_s)}
     now_rig_s = stop_rig_s
+    summaries: dict[str, CameraSummary] = {}
     extra: list[DropGap] = []
     for cam in session.manifest.cameras:
         cid = cam.camera_id
-        if cid in summaries:
+        if cid in live and session.parts.get(cid, 0) == 0:
+            summaries[cid] = live[cid]
             continue
-        # the worker died mid-take (or never answered): keep what its file holds, and record the rest as lost
+        # the worker died mid-take (or never answered), or it restarted and recorded on in part files: keep
+        # what the files hold (merged into one), and record what is missing
         path = session.take_dir / f"{cid}.mcap"
         if not path.exists():
             summaries[cid] = CameraSummary(cid, 0, None, None, (), ())
-            lost_from = session.started_rig_s
         else:
-            _, summary = recover_camera(session.take_dir, cid)
-            summaries[cid] = summary
-            lost_from = summary.last_rig_ts_s if summary.last_rig_ts_s is not None else session.started_rig_s
+            _, summaries[cid] = recover_camera(session.take_dir, cid)
+        if cid in live:
+            continue  # its last part ran to the end of the take
+        summary = summaries[cid]
+        lost_from = summary.last_rig_ts_s if summary.last_rig_ts_s is not None else session.started_rig_s
         lost = max(0, round((now_rig_s - lost_from) * session.fps) - 1)
         if lost:
             extra.append(

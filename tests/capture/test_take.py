@@ -246,3 +246,38 @@ def test_session_restart_and_explained_gaps(tmp_path: Path) -> None:
     ]
     assert summary.count == 5 and [t for t, _ in summary.index] == [0, 1, 2, 6, 7]
     assert [e.record for _, e in summary.index] == [0, 1, 2, 3, 4]
+
+
+def test_recover_merges_a_restarted_cameras_parts(tmp_path: Path) -> None:
+    """A camera whose worker restarted mid-take wrote <cam>.part1.mcap; a power cut then left both files open:
+    recover() rewrites both, merges them into <cam>.mcap and records the restart as a gap."""
+    from dataclasses import replace
+
+    from capture.recover import recover
+    from capture.writer import CameraWriter, create_take
+
+    rng = np.random.default_rng(5)
+    take_dir, _ = create_take(tmp_path, "parts", rig_config={}, cameras=[stream("cam1")])
+    w0 = CameraWriter.open(take_dir, stream("cam1"))
+    for i in range(10):
+        w0.write(frame("cam1", i, rng)[0])
+    w0.flush()
+    w1 = CameraWriter.open(take_dir, stream("cam1"), part=1)
+    for i in range(15, 25):  # the new worker's device starts again at sequence 0; 5 frames were missed
+        rec = frame("cam1", i, rng)[0]
+        w1.write(replace(rec, sequence=i - 15, session=0))
+    w1.flush()
+    crashed = tmp_path / "crashed" / "parts"
+    shutil.copytree(take_dir, crashed)  # both files as the crash left them: no summaries
+    w0.close(), w1.close()
+    report = recover(crashed)
+    assert report.cameras["cam1"].frames_kept == 20
+    assert sorted(p.name for p in crashed.iterdir()) == ["cam1.mcap", "index.json", "take.json"]
+    take = Take.open(crashed)
+    got = list(take.frames("cam1", decode=False))
+    assert [f.trigger_index for f in got] == list(range(10)) + list(range(15, 25))
+    assert [f.record for f in got] == list(range(20))
+    gaps = take.manifest.drops.gaps
+    assert [(g.count, g.reason) for g in gaps] == [(5, "camera worker restarted (continued in a new part)")]
+    assert take.sync_set(20)["cam1"].sequence == 5
+    assert verify(crashed).ok

@@ -142,25 +142,32 @@ def test_camera_that_drops_out_mid_take(daemon: DaemonProc) -> None:
     assert verify(take.path).ok
 
 
-def test_worker_killed_mid_take_keeps_its_frames_and_the_others(daemon: DaemonProc) -> None:
+def test_worker_killed_mid_take_records_on_after_its_restart(daemon: DaemonProc) -> None:
     _start_streaming(daemon)
     assert daemon.cli("record", "start", "--take", "crash").returncode == 0
     time.sleep(1.5)
     with daemon.client() as c:
         assert c.post("/api/cameras/cam1/fault", json={"kind": "kill"}).status_code == 200
+    wait_for(lambda: any(e["kind"] == "record_resumed" for e in _events(daemon)), timeout=60)
     time.sleep(1.5)
+    take_dir = _takes_dir(daemon) / "crash"
+    assert (take_dir / "cam1.part1.mcap").exists()  # the restarted worker writes a continuation part
     r = daemon.cli("record", "stop", "--json")
     assert r.returncode == 0, r.stderr
-    take = Take.open(_takes_dir(daemon) / "crash")
+    assert not list(take_dir.glob("cam1.part*"))  # merged into cam1.mcap at commit
+    take = Take.open(take_dir)
     m = take.manifest
     assert m.status == "complete"
     lost = [g for g in m.drops.gaps if g.camera_id == "cam1"]
-    assert len(lost) == 1 and "worker stopped" in lost[0].reason
-    # cam1 kept what it had flushed (>= 1.5 s minus at most ~0.5 s), cam0 is whole
-    assert m.frame_counts["cam1"] >= 25
-    assert m.frame_counts["cam1"] + lost[0].count == pytest.approx(m.frame_counts["cam0"], abs=3)
-    assert any(e["kind"] == "alarm" and e.get("alarm") == "record_camera_lost" for e in _events(daemon))
+    assert len(lost) == 1 and "worker restarted" in lost[0].reason
+    assert not [g for g in m.drops.gaps if g.camera_id == "cam0"]
+    # cam1 = everything before the kill (less at most ~0.5 s unflushed) + everything after its restart
+    assert m.frame_counts["cam1"] + lost[0].count == pytest.approx(m.frame_counts["cam0"], abs=2)
+    before_kill = [f for f in take.frames("cam1", decode=False)]
+    assert len({f.trigger_index for f in before_kill}) == len(before_kill)  # no duplicates after the merge
     assert verify(take.path).ok
+    sets = list(take.sync_sets())
+    assert sum(1 for s in sets if len(s) == 2) == m.frame_counts["cam1"]
 
 
 def _written(d: DaemonProc) -> dict[str, int]:
