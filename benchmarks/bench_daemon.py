@@ -49,18 +49,19 @@ def _cpu_s(pids: list[int]) -> float:
     return total / HZ
 
 
-def _daemon_run(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
-    config = _rig_yaml(n, tmp / f"rig{n}.yaml")
-    state = tmp / f"state{n}"
+def start_streaming(
+    config: Path, state: Path, extra: tuple[str, ...] = ()
+) -> tuple[subprocess.Popen[bytes], httpx.Client]:
+    """A real daemon process streaming every camera of ``config`` (waits until all do at > 25 fps)."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "rig.cli", "daemon", "--config", str(config), "--state-dir", str(state),
-         "--port", "0"],
+         "--port", "0", *extra],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     try:
         url = wait_for_daemon(proc, state, 60.0)
         token = (state / "token").read_text().strip()
-        c = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+        c = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=120)
         c.post("/api/stream/start").raise_for_status()
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
@@ -68,6 +69,24 @@ def _daemon_run(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
             if all(v["status"] == "streaming" and v["fps"] > 25 for v in st["cameras"].values()):
                 break
             time.sleep(0.5)
+    except BaseException:
+        stop(proc)
+        raise
+    return proc, c
+
+
+def stop(proc: subprocess.Popen[bytes]) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def _daemon_run(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
+    config = _rig_yaml(n, tmp / f"rig{n}.yaml")
+    proc, c = start_streaming(config, tmp / f"state{n}")
+    try:
         time.sleep(2.0)  # let start-up settle
         st0 = c.get("/api/status").json()
         pids = [proc.pid] + [v["pid"] for v in st0["cameras"].values() if v["pid"]]
@@ -97,11 +116,7 @@ def _daemon_run(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
             "cpu_total_pct": round(100 * (cpu1 - cpu0) / wall, 1),
         }
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc)
 
 
 def _bare_source(n: int, seconds: float) -> dict[str, Any]:

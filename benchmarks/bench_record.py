@@ -13,18 +13,12 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import httpx
-
-from benchmarks.bench_daemon import _cpu_s, _rig_yaml
-from rig.client import wait_for_daemon
+from benchmarks.bench_daemon import _cpu_s, _rig_yaml, start_streaming, stop
 
 
 def disk_write_mb_s(folder: Path, total_mb: int = 1024) -> float:
@@ -47,24 +41,9 @@ def disk_write_mb_s(folder: Path, total_mb: int = 1024) -> float:
 
 def _record_run(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
     config = _rig_yaml(n, tmp / f"rig{n}.yaml")
-    state = tmp / f"state{n}"
     takes = tmp / f"takes{n}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rig.cli", "daemon", "--config", str(config), "--state-dir", str(state),
-         "--port", "0", "--takes-dir", str(takes)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+    proc, c = start_streaming(config, tmp / f"state{n}", ("--takes-dir", str(takes)))
     try:
-        url = wait_for_daemon(proc, state, 60.0)
-        token = (state / "token").read_text().strip()
-        c = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=120)
-        c.post("/api/stream/start").raise_for_status()
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline:
-            st = c.get("/api/status").json()
-            if all(v["status"] == "streaming" and v["fps"] > 25 for v in st["cameras"].values()):
-                break
-            time.sleep(0.5)
         time.sleep(2.0)
         st = c.get("/api/status").json()
         pids = [proc.pid] + [v["pid"] for v in st["cameras"].values() if v["pid"]]
@@ -84,11 +63,7 @@ def _record_run(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
         c.post("/api/stream/stop")
         c.close()
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc)
     take_dir = takes / "bench"
     manifest = json.loads((take_dir / "take.json").read_text())
     size = sum(p.stat().st_size for p in take_dir.iterdir() if p.is_file())

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import signal
 import subprocess
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +49,26 @@ def _events(d: DaemonProc) -> list[dict[str, Any]]:
 
 def _takes_dir(d: DaemonProc) -> Path:
     return d.config.parent / "takes"
+
+
+@contextlib.contextmanager
+def own_daemon(tmp_path: Path, edit: Callable[[dict[str, Any]], None] | None = None) -> Iterator[DaemonProc]:
+    """A daemon of its own on the two-camera rig, its config changed by ``edit``; streaming when yielded."""
+    from tests.conftest import two_camera_config
+
+    config = two_camera_config(tmp_path)
+    if edit is not None:
+        data = yaml.safe_load(config.read_text())
+        edit(data)
+        config.write_text(yaml.safe_dump(data))
+    state = tmp_path / "state"
+    proc = start_daemon(config, state, tmp_path / "daemon.out")
+    try:
+        d = DaemonProc(proc, state, wait_ready(proc, state), (state / "token").read_text().strip(), config)
+        _start_streaming(d)
+        yield d
+    finally:
+        stop_daemon(proc)
 
 
 def _trigger_runs(take: Take, cid: str) -> list[int | None]:
@@ -177,25 +199,18 @@ def _written(d: DaemonProc) -> dict[str, int]:
 
 def test_sigkill_everything_mid_take_then_recover(tmp_path: Path) -> None:
     """Power-cut semantics: the daemon and every worker die at once; recover loses at most ~0.5 s."""
-    from tests.conftest import two_camera_config
     from tests.rig.daemon.conftest import RIG_BIN
 
-    config = two_camera_config(tmp_path)
-    state = tmp_path / "state"
-    proc = start_daemon(config, state, tmp_path / "daemon.out")
-    try:
-        d = DaemonProc(proc, state, wait_ready(proc, state), (state / "token").read_text().strip(), config)
-        _start_streaming(d)
+    with own_daemon(tmp_path) as d:
         assert d.cli("record", "start", "--take", "cut").returncode == 0
         time.sleep(2.0)
         before = _written(d)
-        tree = [proc.pid] + [c.pid for c in psutil.Process(proc.pid).children(recursive=True)]
+        tree = [d.proc.pid] + [c.pid for c in psutil.Process(d.proc.pid).children(recursive=True)]
         for pid in tree:
             os.kill(pid, signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        stop_daemon(proc)
-    take_dir = config.parent / "takes" / "cut"
+        d.proc.wait(10)
+    state = d.state_dir
+    take_dir = d.config.parent / "takes" / "cut"
     assert Take.open(take_dir).manifest.status == "recording"
     assert not verify(take_dir).ok
     env = {**os.environ, "RIG_STATE_DIR": str(state)}
@@ -214,19 +229,13 @@ def test_sigkill_everything_mid_take_then_recover(tmp_path: Path) -> None:
 
 
 def test_free_space_guard_stops_the_take_cleanly(tmp_path: Path) -> None:
-    from tests.conftest import two_camera_config
-
-    config = two_camera_config(tmp_path)
-    data = yaml.safe_load(config.read_text())
     free = shutil.disk_usage(tmp_path).free
-    # leave room for ~80 MB of take (the guard needs free > threshold + 50 MB to start)
-    data["storage"] = {"takes_dir": "takes", "min_free_gb": (free - 80e6) / 1e9}
-    config.write_text(yaml.safe_dump(data))
-    state = tmp_path / "state"
-    proc = start_daemon(config, state, tmp_path / "daemon.out")
-    try:
-        d = DaemonProc(proc, state, wait_ready(proc, state), (state / "token").read_text().strip(), config)
-        _start_streaming(d)
+
+    def edit(data: dict[str, Any]) -> None:
+        # leave room for ~80 MB of take (the guard needs free > threshold + 50 MB to start)
+        data["storage"] = {"takes_dir": "takes", "min_free_gb": (free - 80e6) / 1e9}
+
+    with own_daemon(tmp_path, edit) as d:
         assert d.cli("record", "start", "--take", "full").returncode == 0
         stopped = wait_for(
             lambda: [e for e in _events(d) if e["kind"] == "record_stopped"], timeout=120, every=0.5
@@ -235,9 +244,7 @@ def test_free_space_guard_stops_the_take_cleanly(tmp_path: Path) -> None:
         assert any(e["kind"] == "alarm" and e.get("alarm") == "disk_low" for e in _events(d))
         assert _status(d)["state"] == "streaming"  # the rig keeps streaming; only the take ended
         assert shutil.disk_usage(tmp_path).free > (free - 80e6) - 40e6  # stopped before eating the margin
-    finally:
-        stop_daemon(proc)
-    take_dir = config.parent / "takes" / "full"
+    take_dir = d.config.parent / "takes" / "full"
     report = verify(take_dir)
     assert report.ok, report.problems
     m = Take.open(take_dir).manifest
@@ -246,25 +253,17 @@ def test_free_space_guard_stops_the_take_cleanly(tmp_path: Path) -> None:
 
 def test_software_sync_take_without_a_trigger_box(tmp_path: Path) -> None:
     """No trigger box: cameras free-run, sync sets are matched by timestamp, and their keys index the take."""
-    from tests.conftest import two_camera_config
 
-    config = two_camera_config(tmp_path)
-    data = yaml.safe_load(config.read_text())
-    data.pop("trigger_box", None)
-    for cam in data["cameras"]:
-        cam["sync_role"] = "off"
-    config.write_text(yaml.safe_dump(data))
-    state = tmp_path / "state"
-    proc = start_daemon(config, state, tmp_path / "daemon.out")
-    try:
-        d = DaemonProc(proc, state, wait_ready(proc, state), (state / "token").read_text().strip(), config)
-        _start_streaming(d)
+    def edit(data: dict[str, Any]) -> None:
+        data.pop("trigger_box", None)
+        for cam in data["cameras"]:
+            cam["sync_role"] = "off"
+
+    with own_daemon(tmp_path, edit) as d:
         assert _status(d)["sync"]["mode"] == "software"
         r = d.cli("record", "start", "--take", "free", "--duration", "3", "--wait", "--json")
         assert r.returncode == 0, r.stderr
-    finally:
-        stop_daemon(proc)
-    take = Take.open(config.parent / "takes" / "free")
+    take = Take.open(d.config.parent / "takes" / "free")
     sets = list(take.sync_sets())
     complete = [s for s in sets if set(s) == {"cam0", "cam1"}]
     assert len(complete) >= 85  # 3 s at 30 fps; a set at either edge may miss a camera
