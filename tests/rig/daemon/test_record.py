@@ -266,8 +266,10 @@ def test_software_sync_take_without_a_trigger_box(tmp_path: Path) -> None:
     take = Take.open(d.config.parent / "takes" / "free")
     sets = list(take.sync_sets())
     complete = [s for s in sets if set(s) == {"cam0", "cam1"}]
-    assert len(complete) >= 85  # 3 s at 30 fps; a set at either edge may miss a camera
+    counts = take.manifest.frame_counts
+    # 3 s at 30 fps; a set at either edge may miss a camera
+    assert len(complete) >= 85, (len(sets), len(complete), counts, take.manifest.drops)
     spreads = [abs(s["cam0"].rig_ts_s - s["cam1"].rig_ts_s) for s in complete]
-    assert max(spreads) < 0.5 / FPS  # matched within half a frame
+    assert max(spreads) < 0.5 / FPS, sorted(spreads)[-5:]  # matched within half a frame
     assert take.manifest.sync_stats["stream"]["mode"] == "software"
     assert verify(take.path).ok
