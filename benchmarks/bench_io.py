@@ -27,13 +27,10 @@ import open3d as o3d
 
 from calibration.camera import PinholeRadtan
 from capture.export import (
-    CameraGeometry,
-    TakeGeometry,
-    backproject,
     export_images,
     export_ply,
-    transform_points,
 )
+from capture.geometry import CameraGeometry, TakeGeometry, backproject, transform_points
 from capture.importers import azure, import_azure_kinect_mkv, import_folder
 from capture.reader import Take
 

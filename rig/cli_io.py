@@ -126,7 +126,8 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="print machine-readable JSON")] = False,
     ) -> None:
         """Export a take: image sequences, per-frame PLY point clouds, COLMAP or nerfstudio."""
-        from capture.export import TakeGeometry, export_colmap, export_images, export_nerfstudio, export_ply
+        from capture.export import export_colmap, export_images, export_nerfstudio, export_ply
+        from capture.geometry import TakeGeometry
         from capture.reader import Take
 
         if sync_set is not None and frames is not None:

@@ -18,14 +18,12 @@ from calibration.interchange import CameraView, nerfstudio_transforms, read_colm
 from calibration.transforms import apply_T, invert_T, look_at_T_world_cam
 from capture.errors import TakeFormatError
 from capture.export import (
-    CameraGeometry,
-    TakeGeometry,
-    backproject,
     export_colmap,
     export_images,
     export_nerfstudio,
     export_ply,
 )
+from capture.geometry import CameraGeometry, TakeGeometry, backproject
 from capture.importers import import_folder
 from capture.reader import Take
 from capture.verify import verify
@@ -216,7 +214,7 @@ def test_images_round_trip_through_the_folder_importer(sim_take: Path, tmp_path:
 def test_depth_rerendered_in_a_rotated_colour_camera() -> None:
     """A plane 2 m in front of the depth camera, seen by a colour camera turned 5 degrees and shifted."""
     from calibration.transforms import make_T, rotation_about
-    from capture.export import depth_in_colour
+    from capture.geometry import depth_in_colour
 
     colour = PinholeRadtan(320, 240, 300.0, 300.0, 160.0, 120.0, (-0.05, 0.01, 0.0, 0.0, 0.0))
     depth_cam = PinholeRadtan(400, 300, 380.0, 380.0, 200.0, 150.0, (0.1, 0.0, 0.0, 0.0, 0.0))

@@ -13,7 +13,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from capture.errors import TakeFormatError
-from capture.export import CameraGeometry, TakeGeometry, backproject, export_images
+from capture.export import export_images
+from capture.geometry import CameraGeometry, TakeGeometry, backproject
 from capture.importers import import_azure_kinect_mkv, import_folder
 from capture.importers.common import associate_nearest
 from capture.reader import Take
