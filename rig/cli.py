@@ -570,11 +570,12 @@ def main() -> None:
 
 def _register_command_groups() -> None:
     """Command groups that live in their own modules (each adds its commands to ``app`` or a sub-app)."""
-    from rig import cli_calibrate, cli_io, cli_reconstruct
+    from rig import cli_calibrate, cli_io, cli_reconstruct, cli_web
 
     cli_io.register(takes_app)
     cli_calibrate.register(app)
     cli_reconstruct.register(app)
+    cli_web.register(app)
 
 
 _register_command_groups()

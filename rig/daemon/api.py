@@ -1,4 +1,5 @@
-"""The daemon's HTTP/JSON API (FastAPI). Every endpoint needs the bearer token except ``GET /healthz``.
+"""The daemon's HTTP/JSON API (FastAPI). Every endpoint needs the bearer token (or the web page's session
+cookie, see rig/web/auth.py) except ``GET /healthz`` and the web page's static files.
 
 Errors are JSON ``{"error": "...what is wrong and what to do"}`` with a 4xx status; nothing a client sends can
 crash the daemon or read files outside its folders (there are no path parameters that reach the filesystem).
@@ -9,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import secrets
 import threading
 import time
 from collections.abc import AsyncIterator
@@ -24,6 +24,8 @@ from rig import __version__
 from rig.daemon.core import Daemon
 from rig.daemon.state import TransitionError
 from rig.errors import DeviceError, RigError
+from rig.web.auth import check_request
+from rig.web.routes import add_web_routes
 
 log = logging.getLogger(__name__)
 
@@ -65,15 +67,8 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     preview_lock = threading.Lock()
 
     def auth(request: Request) -> None:
-        header = request.headers.get("authorization", "")
-        scheme, _, given = header.partition(" ")
-        if scheme.lower() != "bearer" or not secrets.compare_digest(given.strip().encode(), token.encode()):
-            raise HTTPException(
-                401,
-                "missing or wrong bearer token: send `Authorization: Bearer <token>` with the token from the "
-                "daemon's state directory (the rig CLI finds it with --state-dir)",
-                headers={"WWW-Authenticate": "Bearer"},
-            )
+        # the bearer header (CLI) or the web page's session cookie with its CSRF rules: rig/web/auth.py
+        check_request(request, token)
 
     guarded = [Depends(auth)]
 
@@ -205,4 +200,5 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
             stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
         )
 
+    add_web_routes(app, token)  # the operator's page at / (docs/web.md)
     return app

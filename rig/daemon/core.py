@@ -382,7 +382,7 @@ class Daemon:
     def preview(self, camera_id: str) -> bytes:
         self.require_camera(camera_id)
         sup = self.supervisor
-        if sup is None or self.machine.state is not RigState.STREAMING:
+        if sup is None or self.machine.state not in (RigState.STREAMING, RigState.RECORDING):
             raise RigError("the rig is not streaming: `rig stream start` first")
         jpeg = sup.preview(camera_id)
         if jpeg is None:

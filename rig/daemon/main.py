@@ -15,6 +15,7 @@ from rig.config import RigConfig
 from rig.daemon.api import create_app
 from rig.daemon.core import Daemon
 from rig.daemon.statedir import StateDir
+from rig.web import login_link
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +78,13 @@ def run_daemon(
         url = f"http://{bind_host}:{actual_port}"
         state.write_address(url, os.getpid())
         log.info("rig daemon for %s listening on %s (state %s)", rig.name, url, state.path)
-        config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
+        # the operator's entry point, as Jupyter prints it (the token is in the link: stdout only, never the log)
+        print(f"rig daemon listening on {url}; the rig page: {login_link(url, token)}", flush=True)
+        # open event streams (the web page, `rig events`) never end by themselves: without a limit, SIGTERM
+        # would wait on them until systemd's SIGKILL, and the take being recorded would not be committed
+        config = uvicorn.Config(
+            app, log_level="warning", access_log=False, lifespan="off", timeout_graceful_shutdown=5
+        )
         server = uvicorn.Server(config)
         # uvicorn shuts down on SIGTERM/SIGINT, then re-raises the signal with the handlers it found installed:
         # ours note it, so the clean-up below (stop every camera, release the lock) always runs

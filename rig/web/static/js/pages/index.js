@@ -1,0 +1,6 @@
+// The web app's pages, in navigation order: {id, title, mount(container, {store, api, notify}) -> unmount}.
+// A new page (the calibration wizard) is a module beside this one, added to this list.
+
+import { rigPage } from "./rig.js";
+
+export const PAGES = [rigPage];
