@@ -18,7 +18,17 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-BENCHMARKS = ["bench_render", "bench_realtime", "bench_sync", "bench_daemon", "bench_io", "bench_record"]
+BENCHMARKS = [
+    "bench_render",
+    "bench_realtime",
+    "bench_sync",
+    "bench_daemon",
+    "bench_io",
+    "bench_record",
+    "bench_calibration",
+    "bench_fusion",
+    "bench_jobs",
+]
 
 
 def main(argv: list[str]) -> int:

@@ -187,7 +187,15 @@ def demo(
         f"{take['take']}: {sum(take['frames'].values())} frames, {take['sync_sets']} sync sets, "
         f"{'verified' if take['verified'] else 'PROBLEMS: ' + '; '.join(take['problems'])}",
     )
-    table.add_row("calibrate / reconstruct", "not in the demo yet (issues 5-8)")
+    rec3d = report["stages"]["reconstruct"]
+    table.add_row(
+        "reconstruction (TSDF)",
+        f"{rec3d['frames']} frames in {rec3d['seconds']} s ({rec3d['calibration']} calibration): "
+        f"Chamfer {rec3d['chamfer_cm']} cm (accuracy {rec3d['accuracy_cm']}, completeness "
+        f"{rec3d['completeness_cm']}), F@1cm {rec3d['fscore@1cm']} -> {rec3d['job']}",
+    )
+    if report.get("not_yet"):
+        table.add_row(" / ".join(report["not_yet"]), "not in the demo yet")
     console.print(table)
     console.print(f"report: {out / 'report.json'}")
 
@@ -539,13 +547,14 @@ def main() -> None:
     """Console entry point: user errors are one red line and exit 2; bugs keep their traceback and a log path."""
     from calibration.errors import CalibrationError
     from capture.errors import TakeFormatError
+    from reconstruct.errors import ReconstructError
 
     try:
         code = app(standalone_mode=False)
     except RigError as e:
         err_console.print(f"[red]error:[/] {escape(str(e))}")
         sys.exit(int(getattr(e, "exit_code", 2)))
-    except (CalibrationError, TakeFormatError) as e:
+    except (CalibrationError, TakeFormatError, ReconstructError) as e:
         err_console.print(f"[red]error:[/] {escape(str(e))}")
         sys.exit(2)
     except typer.Exit as e:

@@ -9,7 +9,7 @@ from rig.errors import ConfigError
 
 
 def check_config_file(path: str | Path) -> str:
-    """Loads and validates one YAML config; returns its kind ('rig', 'target'); raises ConfigError."""
+    """Loads and validates one YAML config; returns its kind ('rig', 'target', 'reconstruct-preset'); raises ConfigError."""
     p = Path(path)
     data = read_yaml(p)
     if not isinstance(data, dict):
@@ -28,7 +28,17 @@ def check_config_file(path: str | Path) -> str:
         except TargetError as e:
             raise ConfigError(str(e)) from e
         return "target"
+    if data.get("kind") == "reconstruct-preset":
+        from reconstruct.errors import ReconstructError
+        from reconstruct.jobs import load_preset
+
+        try:
+            load_preset(p)
+        except ReconstructError as e:
+            raise ConfigError(str(e)) from e
+        return "reconstruct-preset"
     raise ConfigError(
-        f"{p}: not a known config (a rig has 'cameras', a target has 'kind: aprilgrid|charuco'); "
+        f"{p}: not a known config (a rig has 'cameras', a target has 'kind: aprilgrid|charuco', a "
+        "reconstruction preset has 'kind: reconstruct-preset'); "
         "see configs/ for examples"
     )

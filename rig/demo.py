@@ -115,6 +115,7 @@ def run_demo(
         rig, out / "takes", "demo-subject", "subject", take_frames, base_dir=config_path.parent
     )
     check = verify(out / "takes" / "demo-subject")
+    calib = "gt"
     report["stages"]["sim_take"] = {
         "take": str(out / "takes" / "demo-subject"),
         "frames": manifest.frame_counts,
@@ -123,7 +124,10 @@ def run_demo(
         "problems": check.problems,
         "sync_sets": check.sync_sets,
     }
-    report["not_yet"] = ["calibrate", "reconstruct"]
+    report["stages"]["reconstruct"] = _reconstruct(
+        out / "takes" / "demo-subject", out / "reconstruct", calib, progress
+    )
+    report["not_yet"] = [x for x in ("calibrate",) if x not in report["stages"]]
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
 
@@ -158,4 +162,34 @@ def _record(
         "sync_spread_max_us": None
         if check.sync_spread_max_s is None
         else round(check.sync_spread_max_s * 1e6, 1),
+    }
+
+
+def _reconstruct(take: Path, job_dir: Path, calib: str, progress: Callable[[str], None]) -> dict[str, Any]:
+    """TSDF fusion of every sync set of ``take`` through the job machinery, with metrics against its truth."""
+    from reconstruct.jobs import run_job
+    from reconstruct.jobspec import JobSpec
+
+    progress(
+        f"reconstructing {take.name} (TSDF fusion, calibration: {calib}) and measuring it against the truth"
+    )
+    t0 = time.perf_counter()
+    manifest = run_job(JobSpec(take=take, out=job_dir, method="tsdf", calib=calib, evaluate=True))
+    summary = (manifest.evaluation or {}).get("summary", {})
+
+    def mean(key: str) -> float | None:
+        v = summary.get(key)
+        return None if v is None else round(float(v["mean"]), 4)
+
+    return {
+        "job": str(job_dir),
+        "calibration": calib,
+        "status": manifest.status,
+        "frames": len(manifest.frames),
+        "seconds": round(time.perf_counter() - t0, 2),
+        "chamfer_cm": mean("chamfer_cm"),
+        "accuracy_cm": mean("accuracy_cm"),
+        "completeness_cm": mean("completeness_cm"),
+        "fscore@1cm": mean("fscore@1cm"),
+        "completeness@1cm": mean("completeness@1cm"),
     }

@@ -35,3 +35,6 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     take = report["stages"]["sim_take"]
     assert take["verified"], take["problems"]
     assert take["sync_sets"] == 6 and set(take["frames"]) == {"cam0", "cam1", "cam2", "cam3"}
+    rec3d = report["stages"]["reconstruct"]
+    assert rec3d["status"] == "complete" and rec3d["frames"] == 6
+    assert rec3d["chamfer_cm"] < 1.0 and rec3d["fscore@1cm"] > 0.8  # TSDF fusion against the true surface

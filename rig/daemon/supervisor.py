@@ -12,6 +12,7 @@ import contextlib
 import logging
 import multiprocessing as mp
 import os
+import queue
 import signal
 import threading
 import time
@@ -28,6 +29,7 @@ from rig.daemon.worker import worker_main
 log = logging.getLogger(__name__)
 
 HANG_TIMEOUT_S = 3.0
+OUTBOX_MAX = 20_000  # messages queued to one worker at most
 STARTUP_TIMEOUT_S = 120.0  # first start of a simulated camera may render its clip
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 10.0
@@ -59,6 +61,10 @@ class WorkerState:
     stream: dict[str, Any] | None = None  # the camera's CameraStream (manifest entry), from its ready message
     reply: tuple[Any, ...] | None = None  # answer to the last request (record start/stop)
     reply_event: threading.Event = field(default_factory=threading.Event)
+    #: messages to the worker, sent by its own thread: no caller ever blocks on a full pipe (which deadlocks
+    #: when the worker is itself blocked sending to a daemon thread that is blocked sending to it)
+    outbox: queue.Queue[tuple[Any, ...] | None] | None = None
+    outbox_dropped: int = 0
 
     def fps(self, now: float) -> float:
         recent = [t for t in self.arrivals if now - t <= 2.0]
@@ -66,6 +72,17 @@ class WorkerState:
             return 0.0
         span = recent[-1] - recent[0]
         return (len(recent) - 1) / span if span > 0 else 0.0
+
+
+def _drain_outbox(conn: Connection, outbox: queue.Queue[tuple[Any, ...] | None]) -> None:
+    while True:
+        msg = outbox.get()
+        if msg is None:
+            return
+        try:
+            conn.send(msg)
+        except (BrokenPipeError, OSError, ValueError):
+            return  # the worker is gone (or its pipe closed): the watcher notices and restarts it
 
 
 class Supervisor:
@@ -152,6 +169,10 @@ class Supervisor:
         proc.start()
         child.close()
         w.process, w.conn = proc, parent
+        w.outbox = queue.Queue(maxsize=OUTBOX_MAX)
+        threading.Thread(
+            target=_drain_outbox, args=(parent, w.outbox), name=f"to-{w.camera_id}", daemon=True
+        ).start()
         w.status = "starting"
         w.started_at = time.monotonic()
         w.ready_at = None
@@ -160,6 +181,10 @@ class Supervisor:
         self.events.publish("camera_starting", camera=w.camera_id, pid=proc.pid)
 
     def _close(self, w: WorkerState) -> None:
+        if w.outbox is not None:
+            with contextlib.suppress(queue.Full):
+                w.outbox.put_nowait(None)
+            w.outbox = None
         if w.conn is not None:
             with contextlib.suppress(OSError):
                 w.conn.close()
@@ -275,14 +300,17 @@ class Supervisor:
 
     # -- requests ---------------------------------------------------------------------------------------
     def send(self, camera_id: str, msg: tuple[Any, ...]) -> bool:
+        """Queues ``msg`` for a streaming worker (never blocks); False when it is not streaming or its
+        outbox is full (a wedged worker: the hang detector deals with it)."""
         with self._lock:
             w = self.workers[camera_id]
-            if w.conn is None or w.status != "streaming":
+            if w.conn is None or w.outbox is None or w.status != "streaming":
                 return False
             try:
-                w.conn.send(msg)
+                w.outbox.put_nowait(msg)
                 return True
-            except (BrokenPipeError, OSError):
+            except queue.Full:
+                w.outbox_dropped += 1
                 return False
 
     def request_all(

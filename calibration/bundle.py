@@ -1,0 +1,292 @@
+"""Global bundle adjustment with pyceres: camera poses, board poses and (optionally) intrinsics.
+
+One residual block per observation (one camera, one view: all its corners at once), with analytic Jacobians
+computed in numpy, so Python is called once per camera and view, never per corner. Ceres applies a loss
+function to a whole block, so the robust loss (Huber or Cauchy) is applied per corner inside the block: each
+corner's 2-vector e becomes ``sqrt(rho(|e|^2) / |e|^2) e``, whose squared norm is exactly ``rho`` (with the
+exact Jacobian of that rescaling), so Ceres minimises the robust cost itself.
+
+Outliers: after each solve, corners whose error exceeds ``reject_sigma`` robust standard deviations (from the
+median error, Rayleigh-distributed for Gaussian pixel noise) are masked out and the problem is solved again,
+until no corner is rejected or ``max_rounds`` is reached.
+
+Parameters: poses are 6-vectors (rotation vector, translation); cameras ``T_cam_ref`` (the reference camera
+held constant: the gauge), boards ``T_ref_board``; intrinsics ``[fx, fy, cx, cy, *dist]``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import pyceres
+
+from calibration.errors import CalibrationError
+from calibration.models import Intrinsics, project_params
+from calibration.observations import Observation
+from calibration.transforms import invert_T, make_T
+
+log = logging.getLogger(__name__)
+
+F64 = npt.NDArray[np.float64]
+LossName = Literal["huber", "cauchy", "none"]
+
+
+# -- rotations ----------------------------------------------------------------------------------------------
+def _skew3(w: F64) -> F64:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def rotvec_to_R(w: F64) -> F64:
+    th = float(np.sqrt(w @ w))
+    K = _skew3(w)
+    if th < 1e-10:
+        return np.asarray(np.eye(3) + K, dtype=np.float64)
+    return np.asarray(
+        np.eye(3) + np.sin(th) / th * K + (1.0 - np.cos(th)) / th**2 * (K @ K), dtype=np.float64
+    )
+
+
+def right_jacobian(w: F64) -> F64:
+    """J_r(w): R(w + dw) ~ R(w) exp(J_r(w) dw)."""
+    th = float(np.sqrt(w @ w))
+    K = _skew3(w)
+    if th < 1e-6:
+        return np.asarray(np.eye(3) - 0.5 * K + (K @ K) / 6.0, dtype=np.float64)
+    return np.asarray(
+        np.eye(3) - (1.0 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K), dtype=np.float64
+    )
+
+
+def _cross_matrix_times(a: F64, B: F64) -> F64:
+    """[a_n]_x @ B for points a (N, 3) and one matrix B (3, K): (N, 3, K)."""
+    return np.asarray(np.cross(a[:, None, :], B.T[None, :, :]).transpose(0, 2, 1), dtype=np.float64)
+
+
+def pose_to_vec(T: F64) -> F64:
+    from scipy.spatial.transform import Rotation
+
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]]).astype(np.float64)
+
+
+def vec_to_pose(v: F64) -> F64:
+    return make_T(rotvec_to_R(v[:3]), v[3:6])
+
+
+# -- robust loss per corner ---------------------------------------------------------------------------------
+def _robust_scale(s: F64, loss: LossName, c: float) -> tuple[F64, F64]:
+    """g(s) = sqrt(rho(s) / s) and dg/ds for squared errors s (px^2)."""
+    c2 = c * c
+    if loss == "none":
+        return np.ones_like(s), np.zeros_like(s)
+    tiny = s < 1e-12
+    ss = np.where(tiny, 1e-12, s)
+    if loss == "huber":
+        rho = np.where(ss <= c2, ss, 2.0 * c * np.sqrt(ss) - c2)
+        drho = np.where(ss <= c2, 1.0, c / np.sqrt(ss))
+    else:  # cauchy
+        rho = c2 * np.log1p(ss / c2)
+        drho = 1.0 / (1.0 + ss / c2)
+    g = np.sqrt(rho / ss)
+    dg = (drho * ss - rho) / (2.0 * ss * ss * g)
+    g = np.where(tiny, 1.0, g)
+    dg = np.where(tiny, 0.0 if loss == "huber" else -1.0 / (4.0 * c2), dg)
+    return g, dg
+
+
+class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
+    """Reprojection errors of all corners of one observation: params (camera pose, board pose, intrinsics)."""
+
+    def __init__(
+        self, intr: Intrinsics, board_pts: F64, pixels: F64, loss: LossName, scale_px: float
+    ) -> None:
+        super().__init__()
+        self.model, self.width, self.height = intr.model, intr.width, intr.height
+        self.n_intr = intr.n_params
+        self.board_pts = np.ascontiguousarray(board_pts, dtype=np.float64)
+        self.pixels = np.ascontiguousarray(pixels, dtype=np.float64)
+        self.mask = np.ones(len(pixels), dtype=bool)
+        self.loss: LossName = loss
+        self.scale_px = scale_px
+        self.set_num_residuals(2 * len(pixels))
+        self.set_parameter_block_sizes([6, 6, self.n_intr])
+
+    def raw_errors(self, cam: F64, board: F64, intr_p: F64) -> F64:
+        """Unmasked, un-robustified pixel errors (N, 2)."""
+        Rb, Rc = rotvec_to_R(board[:3]), rotvec_to_R(cam[:3])
+        Xc = (self.board_pts @ Rb.T + board[3:]) @ Rc.T + cam[3:]
+        uv, _jp, _jk = project_params(self.model, np.asarray(intr_p, dtype=np.float64), Xc, want_jac=False)
+        return np.asarray(uv - self.pixels, dtype=np.float64)
+
+    def Evaluate(self, parameters: list[F64], residuals: F64, jacobians: list[F64 | None] | None) -> bool:
+        cam, board, intr_p = parameters[0], parameters[1], parameters[2]
+        if not (intr_p[0] > 0 and intr_p[1] > 0):
+            return False
+        Rb, Rc = rotvec_to_R(board[:3]), rotvec_to_R(cam[:3])
+        Xw = self.board_pts @ Rb.T + board[3:]
+        Xc = Xw @ Rc.T + cam[3:]
+        if np.any(Xc[:, 2] <= 1e-6):
+            return False
+        want = jacobians is not None and any(j is not None for j in jacobians)
+        uv, Jp, Jk = project_params(self.model, intr_p, Xc, want_jac=want)
+        e = (uv - self.pixels) * self.mask[:, None]
+        s = np.sum(e * e, axis=1)
+        g, dg = _robust_scale(s, self.loss, self.scale_px)
+        residuals[:] = (e * g[:, None]).ravel()
+        if not want or jacobians is None:
+            return True
+        m = self.mask[:, None, None].astype(np.float64)
+        all_quadratic = self.loss == "none" or (self.loss == "huber" and bool(np.all(s <= self.scale_px**2)))
+
+        def robust(J: F64) -> F64:  # (N, 2, P) d e / d x -> d (g e) / d x
+            J = J * m
+            if all_quadratic:
+                return J
+            eJ = np.matmul(e[:, None, :], J)[:, 0, :]  # e^T J
+            return np.asarray(
+                g[:, None, None] * J + (2.0 * dg)[:, None, None] * e[:, :, None] * eJ[:, None, :]
+            )
+
+        n = len(self.pixels)
+        assert Jp is not None and Jk is not None  # want
+        if jacobians[0] is not None or jacobians[1] is not None:
+            Jx = np.empty((n, 3, 12))  # d X_c / d (camera pose, board pose)
+            Jx[:, :, 0:3] = -(Rc @ _cross_matrix_times(Xw, right_jacobian(cam[:3])))
+            Jx[:, :, 3:6] = np.eye(3)
+            Jx[:, :, 6:9] = -((Rc @ Rb) @ _cross_matrix_times(self.board_pts, right_jacobian(board[:3])))
+            Jx[:, :, 9:12] = Rc
+            Jpose = robust(np.matmul(Jp, Jx))
+            if jacobians[0] is not None:
+                jacobians[0][:] = Jpose[:, :, :6].ravel()
+            if jacobians[1] is not None:
+                jacobians[1][:] = Jpose[:, :, 6:].ravel()
+        if jacobians[2] is not None:
+            jacobians[2][:] = robust(Jk).ravel()
+        return True
+
+
+@dataclass
+class BundleOptions:
+    optimise_intrinsics: bool = True
+    loss: LossName = "huber"
+    loss_scale_px: float = 1.0
+    reject_sigma: float = 5.0
+    min_reject_px: float = 0.5
+    max_rounds: int = 4
+    settle_fraction: float = 0.001  # stop the rounds when fewer than this share of corners was just rejected
+    max_iterations: int = 50
+    fix_intrinsics_of: set[str] = field(default_factory=set)
+    fixed_params: tuple[int, ...] = ()  # intrinsic parameter indices held (e.g. (8,): k3 of pinhole-radtan)
+
+
+@dataclass
+class BundleResult:
+    T_ref_cam: dict[str, F64]
+    T_ref_board: dict[int, F64]
+    intrinsics: dict[str, Intrinsics]
+    errors: dict[tuple[str, int], F64]  # (camera, view) -> (N, 2) final pixel errors
+    inlier: dict[tuple[str, int], npt.NDArray[np.bool_]]
+    rounds: int
+    rejected: int
+    converged: bool
+    message: str
+    iterations: int
+    initial_cost: float
+    final_cost: float
+
+
+def bundle_adjust(
+    observations: list[Observation],
+    board_points: dict[tuple[str, int], F64],
+    intrinsics: dict[str, Intrinsics],
+    T_ref_cam: dict[str, F64],
+    T_ref_board: dict[int, F64],
+    reference: str,
+    options: BundleOptions | None = None,
+) -> BundleResult:
+    """Refines everything jointly; the reference camera's pose is held fixed (gauge)."""
+    opt = options or BundleOptions()
+    cam_p = {c: pose_to_vec(invert_T(T)) for c, T in T_ref_cam.items()}  # T_cam_ref
+    board_p = {v: pose_to_vec(T) for v, T in T_ref_board.items()}
+    intr_p = {c: i.params.copy() for c, i in intrinsics.items()}
+    problem = pyceres.Problem()
+    costs: list[tuple[Observation, ViewCost]] = []
+    for o in observations:
+        if o.view not in board_p or o.camera_id not in cam_p:
+            continue
+        cost = ViewCost(intrinsics[o.camera_id], board_points[(o.camera_id, o.view)], o.pixels, opt.loss,
+                        opt.loss_scale_px)  # fmt: skip
+        problem.add_residual_block(cost, None, [cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id]])
+        costs.append((o, cost))
+    if not costs:
+        raise CalibrationError("nothing to adjust: no observation has both a camera and a board pose")
+    problem.set_parameter_block_constant(cam_p[reference])
+    for c, p in intr_p.items():
+        if not opt.optimise_intrinsics or c in opt.fix_intrinsics_of:
+            problem.set_parameter_block_constant(p)
+        elif opt.fixed_params:
+            problem.set_manifold(p, pyceres.SubsetManifold(p.size, list(opt.fixed_params)))
+    so = pyceres.SolverOptions()
+    so.linear_solver_type = pyceres.LinearSolverType.DENSE_SCHUR
+    so.max_num_iterations = opt.max_iterations
+    so.function_tolerance = 1e-7
+    so.gradient_tolerance = 1e-12
+    so.parameter_tolerance = 1e-10
+    so.minimizer_progress_to_stdout = False
+    so.num_threads = 2
+    rounds = rejected = iterations = 0
+    converged, message, initial_cost, final_cost = False, "", float("nan"), float("nan")
+    for rounds in range(1, opt.max_rounds + 1):
+        summary = pyceres.SolverSummary()
+        pyceres.solve(so, problem, summary)
+        iterations += summary.num_successful_steps + summary.num_unsuccessful_steps
+        if rounds == 1:
+            initial_cost = float(summary.initial_cost)
+        final_cost = float(summary.final_cost)
+        converged = summary.termination_type == pyceres.TerminationType.CONVERGENCE
+        message = str(summary.message)
+        errs = [
+            cost.raw_errors(cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id]) for o, cost in costs
+        ]
+        norms = np.concatenate(
+            [np.linalg.norm(e, axis=1)[cost.mask] for e, (_o, cost) in zip(errs, costs, strict=True)]
+        )
+        sigma = float(np.median(norms)) / 1.1774 if norms.size else 0.0  # Rayleigh median = 1.1774 sigma
+        thresh = max(opt.reject_sigma * sigma, opt.min_reject_px)
+        new = 0
+        for e, (_o, cost) in zip(errs, costs, strict=True):
+            bad = cost.mask & (np.linalg.norm(e, axis=1) > thresh)
+            if bad.any():
+                cost.mask &= ~bad
+                new += int(bad.sum())
+        rejected += new
+        log.info("bundle round %d: cost %.4g -> %.4g, %d corners rejected (> %.2f px)", rounds,
+                 summary.initial_cost, summary.final_cost, new, thresh)  # fmt: skip
+        if new <= opt.settle_fraction * norms.size:  # nothing (or a handful) left to reject: done
+            break
+    errors: dict[tuple[str, int], F64] = {}
+    inlier: dict[tuple[str, int], npt.NDArray[np.bool_]] = {}
+    for o, cost in costs:
+        key = (o.camera_id, o.view)
+        errors[key] = cost.raw_errors(cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id])
+        inlier[key] = cost.mask.copy()
+    return BundleResult(
+        T_ref_cam={c: invert_T(vec_to_pose(p)) for c, p in cam_p.items()},
+        T_ref_board={v: vec_to_pose(p) for v, p in board_p.items()},
+        intrinsics={
+            c: Intrinsics.from_params(intrinsics[c].model, intrinsics[c].width, intrinsics[c].height, p)
+            for c, p in intr_p.items()
+        },
+        errors=errors,
+        inlier=inlier,
+        rounds=rounds,
+        rejected=rejected,
+        converged=converged,
+        message=message,
+        iterations=iterations,
+        initial_cost=initial_cost,
+        final_cost=final_cost,
+    )

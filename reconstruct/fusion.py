@@ -1,0 +1,338 @@
+"""Per-frame multi-view TSDF fusion (Open3D ``t.geometry.VoxelBlockGrid``).
+
+For one sync set: every camera's depth is undistorted (nearest neighbour, precomputed map), cleaned (background
+model, depth-edge / flying-pixel filter, edge-preserving bilateral smoothing), cut to the capture volume (floor
+cut included), then integrated with colour into one TSDF; marching cubes, small components removed, optional
+decimation. See docs/reconstruction.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import open3d as o3d
+import open3d.core as o3c
+from pydantic import BaseModel, ConfigDict, Field
+
+from capture.records import Frame
+from reconstruct.background import BackgroundModel
+from reconstruct.cameras import FusionCamera
+from reconstruct.errors import ReconstructError
+from reconstruct.meshdata import MeshData, tensor
+from reconstruct.undistort import DepthUndistorter
+from reconstruct.volume import CaptureVolume
+
+log = logging.getLogger(__name__)
+
+U8 = npt.NDArray[np.uint8]
+U16 = npt.NDArray[np.uint16]
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+
+class TSDFParams(BaseModel):
+    """Parameters of TSDF fusion (method ``tsdf``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: str = Field("tsdf", description="method name (always 'tsdf' here)")
+    voxel_size_m: float = Field(0.006, gt=0.0005, le=0.1, description="TSDF voxel edge length, metres")
+    block_resolution: int = Field(8, ge=4, le=32, description="voxels per block edge (Open3D hash blocks)")
+    trunc_voxels: float = Field(4.0, gt=1.0, le=20.0, description="truncation distance in voxels")
+    weight_threshold: float = Field(
+        0.5,
+        gt=0.0,
+        le=16.0,
+        description="marching cubes skips voxels with less weight (one camera adds 1); Open3D's default 3 "
+        "leaves a sparse rig with an empty mesh",
+    )
+    depth_max_m: float = Field(8.0, gt=0.1, le=65.0, description="depth beyond this is ignored, metres")
+    edge_jump_rel: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="drop pixels whose 3x3 depth range exceeds this share of their depth (flying pixels at "
+        "depth edges); 0 = off (the background and volume cuts already remove most flying pixels)",
+    )
+    bilateral_px: int = Field(5, ge=0, le=15, description="bilateral depth filter window (0 = off)")
+    bilateral_sigma_mm: float = Field(30.0, gt=0.0, description="bilateral filter range sigma, mm")
+    bilateral_sigma_px: float = Field(2.0, gt=0.0, description="bilateral filter spatial sigma, pixels")
+    background_margin_mm: float = Field(
+        30.0, ge=0.0, description="a pixel within this of the background depth (or behind it) is background"
+    )
+    background_margin_rel: float = Field(
+        0.015, ge=0.0, le=0.5, description="... or within this share of the background depth, if larger"
+    )
+    carve_free_space: bool = Field(
+        True,
+        description="pixels cut as background or outside the volume are known empty: every camera integrates "
+        "into every active block, so rays through empty space mark voxels free (costs integration time)",
+    )
+    carve_margin_px: int = Field(
+        0,
+        ge=0,
+        le=20,
+        description="only pixels this far from any non-empty pixel carve: > 0 trades completeness (closing "
+        "follows the silhouettes) for accuracy (no erosion at silhouettes)",
+    )
+    fill_unobserved: bool = Field(
+        True,
+        description="voxels no camera observed (inside the body, hidden from every camera) count as inside, "
+        "so the mesh closes over unseen surface (top of the head, soles) along the carved hull",
+    )
+    colour: bool = Field(True, description="fuse vertex colours from the colour images")
+    min_component_triangles: int = Field(
+        300, ge=0, description="drop connected components with fewer triangles"
+    )
+    min_component_share: float = Field(
+        0.02, ge=0.0, le=1.0, description="... or with less than this share of the largest component"
+    )
+    decimate_triangles: int = Field(
+        0, ge=0, description="quadric decimation to this many triangles (0 = off)"
+    )
+    point_cloud: bool = Field(False, description="also return (and save) the fused, cleaned point cloud")
+
+
+@dataclass(frozen=True, slots=True)
+class FusionResult:
+    """One frame's result: the mesh, optionally the fused points, per-stage timings (seconds)."""
+
+    mesh: MeshData
+    points_m: F64 | None = None  # (P, 3) world, the cleaned depth of every camera
+    points_rgb: U8 | None = None  # (P, 3)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class _CameraPrep:
+    camera: FusionCamera
+    undistort: DepthUndistorter
+    K: o3c.Tensor  # K of the undistorted pinhole image (undistort.K)
+    T_cam_world: o3c.Tensor  # extrinsic (world -> camera)
+    R_world_cam: F32
+    t_world_cam: F32
+
+
+class TSDFFusion:
+    """Fuses sync sets of one rig: per-camera maps are computed once, then :meth:`fuse` per frame."""
+
+    def __init__(
+        self,
+        cameras: list[FusionCamera],
+        params: TSDFParams | None = None,
+        volume: CaptureVolume | None = None,
+        background: BackgroundModel | None = None,
+    ) -> None:
+        if not cameras:
+            raise ReconstructError("no cameras to fuse: the take needs at least one camera with depth")
+        self.params = params or TSDFParams()
+        self.volume = volume
+        self.background = background
+        self._cams: dict[str, _CameraPrep] = {}
+        for cam in cameras:
+            T = cam.T_world_cam
+            undistort = DepthUndistorter(cam.depth)
+            self._cams[cam.camera_id] = _CameraPrep(
+                cam,
+                undistort,
+                tensor(undistort.K),
+                tensor(np.linalg.inv(T)),
+                T[:3, :3].astype(np.float32),
+                T[:3, 3].astype(np.float32),
+            )
+        # computes block coordinates only (its own hash map stays empty)
+        self._probe = self._new_grid(16)
+        # per-camera preparation in threads: OpenCV and NumPy release the GIL on whole images
+        self._threads = ThreadPoolExecutor(max_workers=min(4, len(cameras)), thread_name_prefix="tsdf-prep")
+
+    @property
+    def camera_ids(self) -> list[str]:
+        return list(self._cams)
+
+    def _new_grid(self, block_count: int) -> o3d.t.geometry.VoxelBlockGrid:
+        p = self.params
+        return o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_channels=(o3c.SizeVector([1]), o3c.SizeVector([1]), o3c.SizeVector([3])),
+            voxel_size=p.voxel_size_m,
+            block_resolution=p.block_resolution,
+            block_count=int(block_count),
+        )
+
+    def _prepare_one(self, job: tuple[_CameraPrep, Frame]) -> tuple[_CameraPrep, U16, U8 | None]:
+        cp, frame = job
+        assert frame.depth_mm is not None
+        depth = self.clean_depth(cp.camera.camera_id, frame.depth_mm)
+        colour = None
+        if self.params.colour and frame.colour_bgr is not None:
+            colour = cp.undistort.colour(frame.colour_bgr)
+        return cp, depth, colour
+
+    def close(self) -> None:
+        self._threads.shutdown(wait=False)
+
+    @property
+    def far_mm(self) -> int:
+        """Depth written into pixels known to look at empty space (background, outside the volume)."""
+        return round(self.params.depth_max_m * 1000.0) + 500
+
+    def clean_depth(self, camera_id: str, depth_mm: U16) -> U16:
+        """Undistorted, cleaned depth (h, w) uint16 mm of one camera: background removed, cut to the capture
+        volume, flying pixels dropped, smoothed. 0 = no depth; with ``carve_free_space``, pixels known to see
+        empty space (background, outside the volume) hold :attr:`far_mm`."""
+        cp = self._cams[camera_id]
+        p = self.params
+        if depth_mm.shape != (cp.camera.depth.height, cp.camera.depth.width):
+            raise ReconstructError(
+                f"{camera_id}: depth frame is {depth_mm.shape[1]}x{depth_mm.shape[0]}, the calibration says "
+                f"{cp.camera.depth.width}x{cp.camera.depth.height}: use the calibration of this take"
+            )
+        d = cp.undistort.depth(depth_mm)
+        measured = d > 0
+        empty = np.zeros(d.shape, dtype=bool)
+        if self.background is not None:
+            fg = self.background.foreground(camera_id, d, p.background_margin_mm, p.background_margin_rel)
+            empty |= measured & ~fg
+        if self.volume is not None:
+            rows, cols = np.nonzero(measured & ~empty)
+            z = d[rows, cols].astype(np.float32) * np.float32(1e-3)
+            pc = np.stack([cp.undistort.ray_x[rows, cols] * z, cp.undistort.ray_y[rows, cols] * z, z], axis=1)
+            outside = ~self.volume.contains(pc @ cp.R_world_cam.T + cp.t_world_cam)
+            empty[rows[outside], cols[outside]] = True
+        valid = measured & ~empty
+        df = np.where(valid, d, 0).astype(np.float32)
+        if p.edge_jump_rel > 0:
+            kernel = np.ones((3, 3), np.uint8)
+            far = cv2.dilate(df, kernel)
+            near = cv2.erode(np.where(valid, df, np.float32(1e6)), kernel)
+            valid &= (far - near) <= np.float32(p.edge_jump_rel) * df
+        if p.bilateral_px > 0:
+            df = np.asarray(
+                cv2.bilateralFilter(df, p.bilateral_px, p.bilateral_sigma_mm, p.bilateral_sigma_px),
+                np.float32,
+            )
+        result = np.where(valid, np.round(df), 0).astype(np.uint16)
+        if p.carve_free_space:
+            if p.carve_margin_px > 0:  # keep carving rays off the silhouette: they would erode the surface
+                k = 2 * p.carve_margin_px + 1
+                empty = cv2.erode(empty.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+            result[empty] = self.far_mm
+        return result
+
+    def fuse(self, sync_set: dict[str, Frame]) -> FusionResult:
+        """Fuses one sync set ({camera_id: frame}); cameras missing from the set are skipped."""
+        p = self.params
+        t0 = time.perf_counter()
+        jobs = [
+            (cp, frame)
+            for cid, cp in self._cams.items()
+            if (frame := sync_set.get(cid)) is not None and frame.depth_mm is not None
+        ]
+        inputs = list(self._threads.map(self._prepare_one, jobs))
+        if not inputs:
+            raise ReconstructError(
+                f"sync set has no depth from any calibrated camera (cameras in set: {sorted(sync_set)}, "
+                f"calibrated: {sorted(self._cams)})"
+            )
+        t1 = time.perf_counter()
+        trunc = p.trunc_voxels
+        # integration sees the 'empty' pixels (far_mm), block selection (depth_max_m) does not
+        far_limit = (self.far_mm + 1) / 1000.0
+        images = []
+        coords = []
+        for cp, depth, colour in inputs:
+            dimg = o3d.t.geometry.Image(tensor(depth))
+            cimg = None if colour is None else o3d.t.geometry.Image(tensor(colour))
+            bc = self._probe.compute_unique_block_coordinates(
+                dimg, cp.K, cp.T_cam_world, 1000.0, p.depth_max_m, trunc
+            )
+            images.append((cp, dimg, cimg, bc))
+            coords.append(bc.numpy())
+        union = np.unique(np.concatenate(coords, axis=0), axis=0) if coords else np.zeros((0, 3), np.int32)
+        n_blocks = int(union.shape[0])
+        grid = self._new_grid(max(64, 2 * n_blocks + 64))
+        union_t = tensor(union)
+        use_colour = all(c is not None for _, _, c, _ in images)
+        for cp, dimg, cimg, bc in images:
+            blocks = union_t if p.carve_free_space else bc
+            depth_max = far_limit if p.carve_free_space else p.depth_max_m
+            if use_colour and cimg is not None:
+                grid.integrate(blocks, dimg, cimg, cp.K, cp.K, cp.T_cam_world, 1000.0, depth_max, trunc)
+            else:
+                grid.integrate(blocks, dimg, cp.K, cp.T_cam_world, 1000.0, depth_max, trunc)
+        if p.fill_unobserved and n_blocks:
+            _fill_unobserved(grid, p.weight_threshold)
+        t2 = time.perf_counter()
+        mesh = _mesh_from_grid(grid, p.weight_threshold, use_colour)
+        t3 = time.perf_counter()
+        n_raw = mesh.n_triangles
+        if p.min_component_triangles > 0 or p.min_component_share > 0:
+            mesh = mesh.without_small_components(p.min_component_triangles, p.min_component_share)
+        if p.decimate_triangles:
+            mesh = mesh.decimated(p.decimate_triangles)
+        t4 = time.perf_counter()
+        points = rgb = None
+        if p.point_cloud:
+            points, rgb = self._points(inputs)
+        timings = {"prepare": t1 - t0, "integrate": t2 - t1, "mesh": t3 - t2, "clean": t4 - t3}
+        stats = {
+            "cameras": len(inputs),
+            "blocks": n_blocks,
+            "triangles_raw": n_raw,
+            "triangles": mesh.n_triangles,
+            "vertices": mesh.n_vertices,
+        }
+        log.debug("fused %d cameras: %s", len(inputs), stats)
+        return FusionResult(mesh, points, rgb, timings, stats)
+
+    def _points(self, inputs: list[tuple[_CameraPrep, U16, U8 | None]]) -> tuple[F64, U8 | None]:
+        pts, cols = [], []
+        for cp, depth, colour in inputs:
+            rows, cc = np.nonzero((depth > 0) & (depth < self.far_mm))
+            z = depth[rows, cc].astype(np.float64) * 1e-3
+            pc = np.stack([cp.undistort.ray_x[rows, cc] * z, cp.undistort.ray_y[rows, cc] * z, z], axis=1)
+            T = cp.camera.T_world_cam
+            pts.append(pc @ T[:3, :3].T + T[:3, 3])
+            if colour is not None:
+                cols.append(colour[rows, cc])
+        points = np.concatenate(pts) if pts else np.zeros((0, 3))
+        rgb = np.concatenate(cols).astype(np.uint8) if cols and len(cols) == len(pts) else None
+        return points, rgb
+
+
+def _fill_unobserved(grid: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float) -> None:
+    """Voxels of active blocks that no camera observed become 'inside' (tsdf -1) with just enough weight for
+    marching cubes, so the surface closes where the free space carved by the cameras ends."""
+    active = grid.hashmap().active_buf_indices().numpy().astype(np.int64)
+    weight = grid.attribute("weight").numpy()  # (capacity, r, r, r, 1), shares memory with the grid
+    tsdf = grid.attribute("tsdf").numpy()
+    w = weight[active]
+    unseen = w == 0
+    t = tsdf[active]
+    t[unseen] = -1.0
+    w[unseen] = weight_threshold
+    tsdf[active] = t
+    weight[active] = w
+
+
+def _mesh_from_grid(grid: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float, colour: bool) -> MeshData:
+    tm = grid.extract_triangle_mesh(weight_threshold=weight_threshold)
+    if "positions" not in tm.vertex or tm.vertex.positions.shape[0] == 0:
+        return MeshData(
+            np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8) if colour else None
+        )
+    v = tm.vertex.positions.numpy().astype(np.float64)
+    t = tm.triangle.indices.numpy().astype(np.int32)
+    colours = None
+    if colour and "colors" in tm.vertex:
+        colours = np.clip(np.round(tm.vertex.colors.numpy() * 255.0), 0, 255).astype(np.uint8)
+    return MeshData(v, t, colours)

@@ -1,0 +1,116 @@
+"""Reconstruction metrics against a ground-truth surface, in centimetres.
+
+Distances go from samples on one mesh to the closest point on the *triangles* of the other (Open3D
+``RaycastingScene.compute_closest_points``), never sample-to-sample (which has a floor of a few mm).
+Conventions (both reported, see docs/reconstruction.md):
+
+- ``accuracy_cm``: mean distance reconstruction -> truth (PIFu/PIFuHD's "P2S");
+- ``completeness_cm``: mean distance truth -> reconstruction (ICON/ECON's "P2S": penalises holes);
+- ``chamfer_cm``: the mean of the two;
+- ``fscore@T``: harmonic mean of precision (share of reconstruction samples within T of the truth) and recall
+  (share of truth samples within T of the reconstruction), T = 0.5, 1, 2 cm;
+- ``completeness@1cm``: share of the truth surface within 1 cm of the reconstruction (= recall at 1 cm);
+- ``normal_consistency``: mean |cos| between each sample's face normal and the normal of the closest face on
+  the other mesh, averaged over both directions (1 = perfect).
+
+Samples: ``n_samples`` points per mesh, area-uniform over triangles, from ``numpy.random.default_rng(seed)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import open3d as o3d
+
+from reconstruct.errors import ReconstructError
+from reconstruct.meshdata import MeshData, tensor
+
+F64 = npt.NDArray[np.float64]
+
+THRESHOLDS_CM = (0.5, 1.0, 2.0)
+DEFAULT_SAMPLES = 100_000
+DEFAULT_SEED = 0
+
+
+def sample_surface(mesh: MeshData, n: int, seed: int = DEFAULT_SEED) -> tuple[F64, F64]:
+    """``n`` area-uniform samples on the mesh (points (n, 3), unit face normals (n, 3)), seeded."""
+    v, t = mesh.vertices_m, mesh.triangles
+    if mesh.n_triangles == 0:
+        raise ReconstructError("cannot sample an empty mesh: the reconstruction has no triangles")
+    e1 = v[t[:, 1]] - v[t[:, 0]]
+    e2 = v[t[:, 2]] - v[t[:, 0]]
+    cross = np.cross(e1, e2)
+    area2 = np.linalg.norm(cross, axis=1)
+    if not area2.sum() > 0:
+        raise ReconstructError("cannot sample a mesh of zero area")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(t.shape[0], size=n, p=area2 / area2.sum())
+    r1 = np.sqrt(rng.random(n))
+    r2 = rng.random(n)
+    a = (1.0 - r1)[:, None]
+    b = (r1 * (1.0 - r2))[:, None]
+    c = (r1 * r2)[:, None]
+    pts = a * v[t[face, 0]] + b * v[t[face, 1]] + c * v[t[face, 2]]
+    normals = cross[face] / np.maximum(area2[face], 1e-30)[:, None]
+    return pts, normals
+
+
+class SurfaceQuery:
+    """Closest points on one mesh's triangles (Open3D RaycastingScene, float32)."""
+
+    def __init__(self, mesh: MeshData) -> None:
+        if mesh.n_triangles == 0:
+            raise ReconstructError("cannot measure distances to an empty mesh")
+        self.origin = mesh.vertices_m.mean(axis=0)  # float32 precision near the data
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(
+            tensor((mesh.vertices_m - self.origin).astype(np.float32)),
+            tensor(mesh.triangles.astype(np.uint32)),
+        )
+
+    def closest(self, points: F64) -> tuple[F64, F64]:
+        """Distance (n,) to the surface and the unit normal (n, 3) of the closest triangle."""
+        q = tensor((points - self.origin).astype(np.float32))
+        r = self.scene.compute_closest_points(q)
+        cp = r["points"].numpy().astype(np.float64)
+        d = np.linalg.norm(cp - (points - self.origin), axis=1)
+        return d, r["primitive_normals"].numpy().astype(np.float64)
+
+
+def evaluate(
+    recon: MeshData, truth: MeshData, n_samples: int = DEFAULT_SAMPLES, seed: int = DEFAULT_SEED
+) -> dict[str, Any]:
+    """All figures of the module docstring for one reconstruction against its ground truth."""
+    if recon.n_triangles == 0:
+        raise ReconstructError("the reconstruction is empty (no triangles): nothing to evaluate")
+    p_rec, n_rec = sample_surface(recon, n_samples, seed)
+    p_gt, n_gt = sample_surface(truth, n_samples, seed + 1)
+    d_rec_gt, n_gt_at_rec = SurfaceQuery(truth).closest(p_rec)
+    d_gt_rec, n_rec_at_gt = SurfaceQuery(recon).closest(p_gt)
+    # degenerate (zero-area) closest triangles have no normal: they do not vote
+    nc_rec = np.nanmean(np.abs(np.sum(n_rec * n_gt_at_rec, axis=1)))
+    nc_gt = np.nanmean(np.abs(np.sum(n_gt * n_rec_at_gt, axis=1)))
+    acc = 100.0 * float(d_rec_gt.mean())
+    comp = 100.0 * float(d_gt_rec.mean())
+    out: dict[str, Any] = {
+        "accuracy_cm": acc,
+        "completeness_cm": comp,
+        "chamfer_cm": 0.5 * (acc + comp),
+        "accuracy_median_cm": 100.0 * float(np.median(d_rec_gt)),
+        "completeness_median_cm": 100.0 * float(np.median(d_gt_rec)),
+        "normal_consistency": float(0.5 * (nc_rec + nc_gt)),
+    }
+    for t_cm in THRESHOLDS_CM:
+        t = t_cm / 100.0
+        prec = float((d_rec_gt < t).mean())
+        rec = float((d_gt_rec < t).mean())
+        f = 0.0 if prec + rec == 0 else 2.0 * prec * rec / (prec + rec)
+        out[f"precision@{t_cm:g}cm"] = prec
+        out[f"recall@{t_cm:g}cm"] = rec
+        out[f"fscore@{t_cm:g}cm"] = f
+    out["completeness@1cm"] = out["recall@1cm"]
+    out["samples"] = n_samples
+    out["seed"] = seed
+    return out

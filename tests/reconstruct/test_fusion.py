@@ -1,0 +1,166 @@
+"""TSDF fusion on a simulated take (4 cameras, clothed subject, the simulator's default depth noise) against
+the simulator's ground truth."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from capture.reader import Take
+from reconstruct.background import BackgroundModel, build_background
+from reconstruct.cameras import FusionCamera, load_cameras
+from reconstruct.evaluation import gt_mesh_path
+from reconstruct.fusion import FusionResult, TSDFFusion, TSDFParams
+from reconstruct.meshdata import read_mesh
+from reconstruct.metrics import evaluate
+from reconstruct.volume import CaptureVolume, volume_from_rig_config
+
+from .conftest import SimTakes
+
+
+class Rig:
+    def __init__(self, takes: SimTakes) -> None:
+        self.take = Take.open(takes.subject)
+        self.cameras: list[FusionCamera] = load_cameras(self.take, "gt")
+        self.background: BackgroundModel = build_background(Take.open(takes.empty), self.cameras)
+        self.volume: CaptureVolume = volume_from_rig_config(
+            self.take.manifest.rig_config, [c.T_world_cam[:3, 3] for c in self.cameras]
+        )
+        self.sync_set = self.take.sync_set(0)
+        self.truth = read_mesh(gt_mesh_path(takes.subject, 0))
+
+    def fuse(self, *, background: bool = True, volume: bool = True, **params: Any) -> FusionResult:
+        fusion = TSDFFusion(
+            self.cameras,
+            TSDFParams(**params),
+            self.volume if volume else None,
+            self.background if background else None,
+        )
+        try:
+            return fusion.fuse(self.sync_set)
+        finally:
+            fusion.close()
+
+
+@pytest.fixture(scope="module")
+def rig(sim_takes: SimTakes) -> Rig:
+    return Rig(sim_takes)
+
+
+@pytest.fixture(scope="module")
+def default_result(rig: Rig) -> FusionResult:
+    return rig.fuse(point_cloud=True)
+
+
+@pytest.fixture(scope="module")
+def default_metrics(rig: Rig, default_result: FusionResult) -> dict[str, Any]:
+    return evaluate(default_result.mesh, rig.truth, n_samples=50_000)
+
+
+def test_accuracy_against_ground_truth(default_metrics: dict[str, Any]) -> None:
+    """Measured here: accuracy ~0.33 cm, completeness ~0.47 cm, Chamfer ~0.40 cm, F@1cm ~0.93 (precision ~0.98,
+    recall ~0.89). The issue's goal (Chamfer <= 0.3 cm, F@1cm >= 0.95) is not reached: ~11 % of the true surface
+    (top of head and shoulders, soles, inner limbs) is seen by no camera of this rig (docs/reconstruction.md)."""
+    m = default_metrics
+    assert m["accuracy_cm"] < 0.4
+    assert m["chamfer_cm"] < 0.5
+    assert m["precision@1cm"] > 0.96
+    assert m["fscore@1cm"] > 0.9
+    assert m["fscore@2cm"] > 0.95
+    assert m["completeness@1cm"] > 0.85
+    assert m["normal_consistency"] > 0.7
+
+
+def test_mesh_is_the_subject_inside_the_capture_volume(rig: Rig, default_result: FusionResult) -> None:
+    mesh = default_result.mesh
+    assert mesh.n_triangles > 50_000
+    lo, hi = mesh.vertices_m.min(axis=0), mesh.vertices_m.max(axis=0)
+    tlo, thi = rig.truth.vertices_m.min(axis=0), rig.truth.vertices_m.max(axis=0)
+    np.testing.assert_allclose(lo, tlo, atol=0.03)
+    np.testing.assert_allclose(hi, thi, atol=0.03)
+    assert rig.volume.contains(mesh.vertices_m).mean() > 0.99
+    # small components are gone: everything is one body
+    assert mesh.without_small_components(1, 0.0).n_triangles == mesh.n_triangles
+
+
+def test_without_background_and_volume_cut_the_stage_comes_along(
+    rig: Rig, default_metrics: dict[str, Any]
+) -> None:
+    coarse: dict[str, Any] = {"voxel_size_m": 0.02, "carve_free_space": False, "fill_unobserved": False}
+    raw = rig.fuse(background=False, volume=False, **coarse)
+    cut = rig.fuse(**coarse)
+    assert raw.mesh.surface_area_m2() > 5 * cut.mesh.surface_area_m2()  # floor and backdrop
+    m = evaluate(raw.mesh, rig.truth, n_samples=20_000)
+    assert m["precision@2cm"] < 0.3 < default_metrics["precision@2cm"]
+
+
+def test_background_model_alone_removes_the_floor(rig: Rig) -> None:
+    """Background removal without any volume cut keeps the subject and drops nearly all of the stage."""
+    only_bg = rig.fuse(volume=False)
+    m = evaluate(only_bg.mesh, rig.truth, n_samples=20_000)
+    assert m["precision@2cm"] > 0.9
+
+
+def test_open3d_default_weight_threshold_loses_the_surface(rig: Rig) -> None:
+    """ANCHORS' trap: extract_triangle_mesh defaults to weight_threshold=3, but a surface voxel of a 4-camera
+    rig is seen by 1-2 cameras; our default (0.5) keeps it."""
+    assert TSDFParams().weight_threshold < 1.0
+    strict = rig.fuse(weight_threshold=3.0, carve_free_space=False, fill_unobserved=False)
+    loose = rig.fuse(carve_free_space=False, fill_unobserved=False)
+    assert strict.mesh.n_triangles < 0.2 * loose.mesh.n_triangles
+
+
+def test_free_space_carving_closes_unseen_surface(rig: Rig, default_metrics: dict[str, Any]) -> None:
+    plain = rig.fuse(carve_free_space=False, fill_unobserved=False)
+    m = evaluate(plain.mesh, rig.truth, n_samples=50_000)
+    assert default_metrics["completeness_cm"] < m["completeness_cm"] - 0.03
+    assert default_metrics["recall@1cm"] > m["recall@1cm"] + 0.01
+
+
+def test_vertex_colours_come_from_the_colour_images(rig: Rig, default_result: FusionResult) -> None:
+    """Project the fused vertices back into each camera where they are the visible surface: the vertex colour
+    matches the (undistorted, RGB) colour pixel there."""
+    mesh = default_result.mesh
+    assert mesh.colours_rgb is not None
+    fusion = TSDFFusion(rig.cameras, TSDFParams(), rig.volume, rig.background)
+    diffs = []
+    for cam in rig.cameras:
+        frame = rig.sync_set[cam.camera_id]
+        assert frame.colour_bgr is not None and frame.depth_mm is not None
+        und = fusion._cams[cam.camera_id].undistort
+        rgb = und.colour(frame.colour_bgr).astype(np.float64)
+        depth = fusion.clean_depth(cam.camera_id, frame.depth_mm).astype(np.float64) / 1000.0
+        T_cam_world = np.linalg.inv(cam.T_world_cam)
+        pc = mesh.vertices_m @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        K = und.K
+        u = np.round(K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]).astype(int)
+        v = np.round(K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]).astype(int)
+        ok = (pc[:, 2] > 0) & (u >= 0) & (u < und.width) & (v >= 0) & (v < und.height)
+        ok[ok] &= np.abs(depth[v[ok], u[ok]] - pc[ok, 2]) < 0.01
+        diffs.append(np.abs(rgb[v[ok], u[ok]] - mesh.colours_rgb[ok]).mean(axis=1))
+    fusion.close()
+    d = np.concatenate(diffs)
+    assert d.size > 20_000
+    assert np.median(d) < 12.0
+
+
+def test_fused_point_cloud_lies_on_the_surface(rig: Rig, default_result: FusionResult) -> None:
+    from reconstruct.metrics import SurfaceQuery
+
+    pts = default_result.points_m
+    assert pts is not None and default_result.points_rgb is not None
+    assert len(pts) == len(default_result.points_rgb) > 20_000
+    assert rig.volume.contains(pts).mean() > 0.999  # subject points only, no 'empty space' markers
+    d, _ = SurfaceQuery(rig.truth).closest(pts)
+    assert np.median(d) < 0.005
+
+
+def test_cameras_missing_from_a_sync_set_are_skipped(rig: Rig) -> None:
+    fusion = TSDFFusion(rig.cameras, TSDFParams(), rig.volume, rig.background)
+    partial = {k: v for k, v in rig.sync_set.items() if k != rig.cameras[0].camera_id}
+    result = fusion.fuse(partial)
+    fusion.close()
+    assert result.stats["cameras"] == len(rig.cameras) - 1
+    assert result.mesh.n_triangles > 10_000

@@ -1,0 +1,69 @@
+"""Metrics against analytic cases: identical surfaces, concentric spheres, a surface with a hole."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from reconstruct.errors import ReconstructError
+from reconstruct.meshdata import MeshData
+from reconstruct.metrics import SurfaceQuery, evaluate, sample_surface
+
+
+def sphere(radius: float, resolution: int = 60) -> MeshData:
+    return MeshData.from_o3d(o3d.geometry.TriangleMesh.create_sphere(radius=radius, resolution=resolution))
+
+
+def test_identical_meshes_score_perfectly() -> None:
+    s = sphere(0.5)
+    m = evaluate(s, s, n_samples=20_000)
+    assert m["chamfer_cm"] < 1e-3
+    assert m["fscore@0.5cm"] == pytest.approx(1.0)
+    assert m["completeness@1cm"] == pytest.approx(1.0)
+    assert m["normal_consistency"] > 0.999
+
+
+def test_concentric_spheres_measure_the_gap_in_both_directions() -> None:
+    """A sphere of 0.5 m against one of 0.507 m: every distance is ~7 mm (chord error of the tessellation is
+    ~0.4 mm at this resolution), so accuracy = completeness = chamfer ~ 0.7 cm and F-score flips between 0.5
+    and 1 cm."""
+    inner, outer = sphere(0.5, 120), sphere(0.507, 120)
+    m = evaluate(inner, outer, n_samples=20_000)
+    assert m["accuracy_cm"] == pytest.approx(0.7, abs=0.06)
+    assert m["completeness_cm"] == pytest.approx(0.7, abs=0.06)
+    assert m["fscore@0.5cm"] < 0.05
+    assert m["fscore@1cm"] > 0.99
+    assert m["normal_consistency"] > 0.99
+
+
+def test_a_hole_costs_completeness_not_accuracy() -> None:
+    """Cutting the top cap off the reconstruction: reconstruction -> truth stays ~0, truth -> reconstruction
+    grows, recall drops by about the cap's share of the area."""
+    truth = sphere(0.5, 80)
+    z = truth.vertices_m[truth.triangles].mean(axis=1)[:, 2]
+    holed = truth.select_triangles(z < 0.4)  # cap above 0.4 m: area share (0.5 - 0.4) / 1.0 = 10 %
+    m = evaluate(holed, truth, n_samples=40_000)
+    assert m["accuracy_cm"] < 0.01
+    assert m["completeness_cm"] > 0.5
+    assert m["completeness@1cm"] == pytest.approx(0.9, abs=0.02)
+    assert m["precision@1cm"] == pytest.approx(1.0)
+
+
+def test_samples_are_seeded_and_on_the_surface() -> None:
+    s = sphere(0.5)
+    a, na = sample_surface(s, 5000, seed=3)
+    b, _ = sample_surface(s, 5000, seed=3)
+    c, _ = sample_surface(s, 5000, seed=4)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    d, _ = SurfaceQuery(s).closest(a)
+    assert d.max() < 1e-5
+    # outward face normals on a sphere point away from the centre
+    assert np.mean(np.sum(na * a, axis=1) > 0) > 0.99
+
+
+def test_empty_reconstruction_is_a_clear_error() -> None:
+    empty = MeshData(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+    with pytest.raises(ReconstructError, match="empty"):
+        evaluate(empty, sphere(0.5))

@@ -1,0 +1,110 @@
+"""`rig reconstruct` and `rig eval` as a user runs them (real subprocesses on a simulated take)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.reconstruct.conftest import SimTakes, shared_sim_takes
+
+RIG = Path(sys.executable).parent / "rig"
+
+
+def rig(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(RIG), *map(str, args)], capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def takes(tmp_path_factory: pytest.TempPathFactory) -> SimTakes:
+    return shared_sim_takes(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def job(takes: SimTakes, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cli-job") / "job"
+    proc = rig(
+        "reconstruct", takes.subject, "--out", out, "--calib", "gt", "--background", takes.empty,
+        "--preset", "tsdf-fast", "--param", "voxel_size_m=0.008", "--frames", "0:1", "--workers", "1", "--json",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["status"] == "complete" and result["summary"]["done"] == 1
+    return out
+
+
+def test_reconstruct_writes_a_job_folder(job: Path) -> None:
+    manifest = json.loads((job / "job.json").read_text())
+    assert manifest["params"]["voxel_size_m"] == 0.008  # --param over the preset
+    assert manifest["params"]["decimate_triangles"] == 60000  # from configs/reconstruct/tsdf-fast.yaml
+    mesh = job / manifest["frames"]["0"]["outputs"]["mesh"]
+    assert mesh.suffix == ".ply" and mesh.stat().st_size > 100_000
+
+
+def test_eval_prints_and_records_metrics(job: Path, takes: SimTakes) -> None:
+    proc = rig("eval", job, "--gt", takes.subject, "--samples", "20000", "--json")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    m = report["frames"]["0"]
+    assert m["fscore@1cm"] > 0.85 and m["chamfer_cm"] < 0.6 and m["samples"] == 20000
+    assert set(report["summary"]) >= {"chamfer_cm", "fscore@1cm", "completeness@1cm", "normal_consistency"}
+    manifest = json.loads((job / "job.json").read_text())
+    assert manifest["frames"]["0"]["metrics"]["chamfer_cm"] == m["chamfer_cm"]
+    assert manifest["evaluation"]["summary"]["frames"] == 1
+    table = rig("eval", job, "--gt", takes.subject, "--samples", "5000")
+    assert table.returncode == 0 and "completeness" in table.stdout and "chamfer" in table.stdout
+
+
+def test_second_run_from_a_spec_file_has_nothing_to_do(job: Path, takes: SimTakes, tmp_path: Path) -> None:
+    """The same job written as a spec file (preset and --param spelt out) resumes the folder: all done."""
+    spec = tmp_path / "job.yaml"
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "takes": [str(takes.subject)],
+                "out": str(job),
+                "frames": "0:1",
+                "calib": "gt",
+                "background": str(takes.empty),
+                "params": {
+                    "voxel_size_m": 0.008,
+                    "carve_free_space": False,
+                    "fill_unobserved": False,
+                    "decimate_triangles": 60000,
+                },
+            }
+        )
+    )
+    proc = rig("reconstruct", "--spec", spec)
+    assert proc.returncode == 0, proc.stderr
+    assert "nothing to do" in proc.stdout
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(f"takes: [{takes.subject}]\nout: {tmp_path / 'o'}\nframe: '0:1'\n")
+    proc = rig("reconstruct", "--spec", bad)
+    assert proc.returncode == 2 and "frame" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--method", "nerf"], "choose one of tsdf"),
+        (["--frames", "5:3"], "B must be greater than A"),
+        (["--param", "voxel_size_m=-1"], "voxel_size_m"),
+        (["--preset", "no-such-preset"], "configs/reconstruct"),
+    ],
+)
+def test_user_errors_are_one_line(takes: SimTakes, tmp_path: Path, args: list[str], message: str) -> None:
+    proc = rig("reconstruct", takes.subject, "--out", tmp_path / "x", "--calib", "gt", *args)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_eval_needs_a_job_folder_and_ground_truth(takes: SimTakes, tmp_path: Path, job: Path) -> None:
+    proc = rig("eval", tmp_path, "--gt", takes.subject)
+    assert proc.returncode == 2 and "job folder" in proc.stderr
+    proc = rig("eval", job, "--gt", takes.empty)  # an empty stage has no subject surface
+    assert proc.returncode == 2 and "no subject surface" in proc.stderr and "Traceback" not in proc.stderr
