@@ -52,11 +52,16 @@ def _record_run(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
         stream_cpu = (_cpu_s(pids) - cpu0) / (time.monotonic() - t0)
         c.post("/api/record/start", json={"take": "bench", "duration_s": seconds}).raise_for_status()
         cpu0, t0 = _cpu_s(pids), time.monotonic()
-        while True:
+        deadline = time.monotonic() + seconds + 180
+        while time.monotonic() < deadline:
             st = c.get("/api/status").json()
-            if st["state"] != "recording":
+            if (st.get("last_take") or {}).get("take") == "bench":
                 break
             time.sleep(0.5)
+        else:
+            raise RuntimeError(
+                f"the take did not commit: state {st['state']}, recording {st.get('recording')}"
+            )
         rec_cpu = (_cpu_s(pids) - cpu0) / (time.monotonic() - t0)
         last = st["last_take"]
         restarts = sum(v["restarts"] for v in st["cameras"].values())

@@ -187,6 +187,14 @@ def demo(
         f"{take['take']}: {sum(take['frames'].values())} frames, {take['sync_sets']} sync sets, "
         f"{'verified' if take['verified'] else 'PROBLEMS: ' + '; '.join(take['problems'])}",
     )
+    cal = report["stages"].get("calibrate")
+    if cal is not None:
+        table.add_row(
+            "calibration",
+            f"{cal['sync_sets']} sync sets: median camera error {cal['median_rotation_error_deg']} deg, "
+            f"{cal['median_translation_error_mm']} mm vs truth; reprojection RMS <= {cal['rms_px_max']} px "
+            f"-> {cal['calibration']}",
+        )
     rec3d = report["stages"]["reconstruct"]
     table.add_row(
         "reconstruction (TSDF)",

@@ -4,10 +4,10 @@
 2. Start a real daemon process on a free loopback port, stream every camera hardware-synced by the built-in
    trigger box (an emulator on a pseudo-terminal), wait for sync sets, take a live preview, stop, shut down.
 3. Record a short take through the daemon (every camera's worker writes its MCAP) and verify it.
-4. Write a short take of the simulated person straight from the world (``rig sim take``, with ground truth)
-   and verify it.
-
-(Calibration and reconstruction join here as their issues land.)
+4. Calibrate: a simulated calibration take (an operator carrying an AprilGrid through the volume, at a
+   reduced rate) solved by ``rig calibrate solve``, its camera errors measured against the simulator's truth.
+5. Write a short take of the simulated person straight from the world (``rig sim take``, with ground truth),
+   verify it, fuse it (TSDF) and measure the meshes against the true surface.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ def run_demo(
     stream_s: float = 5.0,
     take_frames: int = 6,
     record_s: float = 3.0,
+    calib_frames: int = 40,
     progress: Callable[[str], None] = lambda _msg: None,
 ) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
@@ -106,6 +107,9 @@ def run_demo(
                 proc.kill()
     report["stages"]["daemon_exit_code"] = proc.returncode
 
+    if calib_frames > 0:
+        report["stages"]["calibrate"] = _calibrate(rig, config_path, out, calib_frames, progress)
+
     progress("writing a short simulated take (offline, with ground truth) and verifying it")
     from capture.verify import verify
     from rig.sim.simtake import write_sim_take
@@ -128,6 +132,11 @@ def run_demo(
         out / "takes" / "demo-subject", out / "reconstruct", calib, progress
     )
     report["not_yet"] = [x for x in ("calibrate",) if x not in report["stages"]]
+    if "calibrate" in report["stages"]:
+        report["notes"] = [
+            "the fusion uses the simulator's true cameras (calib gt): the solved calibration's world frame is its "
+            "first camera's, not the stage's, and the meshes are measured in the stage's frame"
+        ]
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
 
@@ -192,4 +201,49 @@ def _reconstruct(take: Path, job_dir: Path, calib: str, progress: Callable[[str]
         "completeness_cm": mean("completeness_cm"),
         "fscore@1cm": mean("fscore@1cm"),
         "completeness@1cm": mean("completeness@1cm"),
+    }
+
+
+CALIB_RATE_HZ = 0.5  # the board's path lasts ~90 s: a reduced rate spreads the views over all of it
+
+
+def _calibrate(
+    rig: RigConfig, config_path: Path, out: Path, frames: int, progress: Callable[[str], None]
+) -> dict[str, Any]:
+    """A simulated calibration take solved by ``rig calibrate solve``; errors against the simulator's truth."""
+    from rig.sim.simtake import write_sim_take
+
+    box = rig.trigger_box
+    cal_rig = (
+        rig
+        if box is None
+        else rig.model_copy(update={"trigger_box": box.model_copy(update={"rate_hz": CALIB_RATE_HZ})})
+    )
+    progress(f"rendering a calibration take ({frames} sync sets of an operator carrying an AprilGrid)")
+    t0 = time.perf_counter()
+    write_sim_take(
+        cal_rig, out / "takes", "demo-calibration", "calibration", frames, base_dir=config_path.parent
+    )
+    render_s = time.perf_counter() - t0
+    progress("calibrating every camera from it (rig calibrate solve)")
+    t0 = time.perf_counter()
+    cmd = [sys.executable, "-m", "rig.cli", "calibrate", "solve", str(out / "takes" / "demo-calibration"),
+           "--target", "aprilgrid-6x6", "--out", str(out / "calib.yaml"), "--report", str(out / "calibration"),
+           "--json"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    if proc.returncode != 0:
+        raise RigError(f"calibration failed: {proc.stderr.strip()[-2000:]}")
+    summary = json.loads(proc.stdout)
+    gt = summary.get("ground_truth") or {}
+    rms = {c: (v.get("quality") or {}).get("rms_px") for c, v in summary.get("cameras", {}).items()}
+    return {
+        "calibration": str(out / "calib.yaml"),
+        "report": summary.get("report"),
+        "sync_sets": frames,
+        "render_seconds": round(render_s, 1),
+        "solve_seconds": round(time.perf_counter() - t0, 1),
+        "median_rotation_error_deg": gt.get("median_rotation_error_deg"),
+        "median_translation_error_mm": gt.get("median_translation_error_mm"),
+        "reprojection_rms_px": rms,
+        "rms_px_max": max((r for r in rms.values() if r is not None), default=None),
     }

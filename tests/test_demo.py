@@ -38,3 +38,8 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     rec3d = report["stages"]["reconstruct"]
     assert rec3d["status"] == "complete" and rec3d["frames"] == 6
     assert rec3d["chamfer_cm"] < 1.0 and rec3d["fscore@1cm"] > 0.8  # TSDF fusion against the true surface
+    cal = report["stages"]["calibrate"]
+    assert Path(cal["calibration"]).is_file() and Path(cal["report"]).is_file()
+    assert cal["median_rotation_error_deg"] < 0.2 and cal["median_translation_error_mm"] < 5.0, cal
+    assert cal["rms_px_max"] < 1.0
+    assert report["not_yet"] == []
