@@ -242,8 +242,12 @@ def _calibrate(
         "sync_sets": frames,
         "render_seconds": round(render_s, 1),
         "solve_seconds": round(time.perf_counter() - t0, 1),
-        "median_rotation_error_deg": gt.get("median_rotation_error_deg"),
-        "median_translation_error_mm": gt.get("median_translation_error_mm"),
+        "median_rotation_error_deg": _rounded(gt.get("median_rotation_error_deg"), 4),
+        "median_translation_error_mm": _rounded(gt.get("median_translation_error_mm"), 3),
         "reprojection_rms_px": rms,
         "rms_px_max": max((r for r in rms.values() if r is not None), default=None),
     }
+
+
+def _rounded(value: Any, digits: int) -> float | None:
+    return None if value is None else round(float(value), digits)
