@@ -190,9 +190,7 @@ class Daemon:
         end = take.started_rig_s + duration_s
         if self._stop.wait(max(0.0, end - self.rig_time())):
             return
-        with self._command_lock:
-            if self.take is take:
-                self._finish_take("duration reached", stop_rig_s=end)
+        self._finish_if_current(take, "duration reached", end)
 
     def _on_assigned(self, batches: list[Any]) -> None:
         take, sup = self.take, self.supervisor
@@ -226,15 +224,16 @@ class Daemon:
             )
             if take is not None:
                 threading.Thread(
-                    target=self._stop_take_async, args=(take, "disk free-space guard"), daemon=True
+                    target=self._finish_if_current, args=(take, "disk free-space guard"), daemon=True
                 ).start()
         elif kind == "record_error":
             self.events.publish("alarm", alarm="record_error", camera=camera_id, message=str(payload))
 
-    def _stop_take_async(self, take: TakeSession, reason: str) -> None:
+    def _finish_if_current(self, take: TakeSession, reason: str, stop_rig_s: float | None = None) -> None:
+        """Ends ``take`` unless an operator ended it first (the timer and the disk guard run on their threads)."""
         with self._command_lock:
             if self.take is take:
-                self._finish_take(reason)
+                self._finish_take(reason, stop_rig_s)
 
     def _take_sync_stats(self) -> dict[str, Any]:
         if self.sync is None:

@@ -81,7 +81,6 @@ class CameraRecorder:
         stream: CameraStream,
         *,
         fps: float,
-        hardware_sync: bool,
         min_free_bytes: int,
         send: Callable[[tuple[Any, ...]], None],
         start_rig_s: float = float("-inf"),
@@ -92,7 +91,6 @@ class CameraRecorder:
     ) -> None:
         self.stream = stream
         self.fps = fps
-        self.hardware_sync = hardware_sync
         self.min_free_bytes = min_free_bytes
         self.assign_wait_s = assign_wait_s
         self._send = send

@@ -11,8 +11,6 @@ from __future__ import annotations
 import logging
 import math
 import shutil
-import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,8 +47,6 @@ class TakeSession:
     hardware_sync: bool
     recording: set[str] = field(default_factory=set)  # cameras whose recorder runs
     drops: dict[str, int] = field(default_factory=dict)
-    stop_reason: str | None = None
-    lock: threading.Lock = field(default_factory=threading.Lock)
     min_free_bytes: int = 0
     compression: str = "lz4"
     parts: dict[str, int] = field(default_factory=dict)  # camera -> its current part (0: no restart yet)
@@ -120,9 +116,8 @@ def start_take(
     )
     session = TakeSession(take_id, take_dir, manifest, now_rig_s, duration_s, fps, hardware_sync,
                           min_free_bytes=min_free_bytes, compression=compression)  # fmt: skip
-    start_rig_s = window_edge(now_rig_s + START_DELAY_S, pulses)
-    session.started_rig_s = start_rig_s
-    msg = ("record_start", str(take_dir), fps, hardware_sync, min_free_bytes, start_rig_s, compression, 0)
+    session.started_rig_s = window_edge(now_rig_s + START_DELAY_S, pulses)
+    msg = _record_start_msg(session, session.started_rig_s, 0)
     replies = supervisor.request_all({c.camera_id: msg for c in streams}, START_TIMEOUT_S)
     failures: dict[str, str] = {}
     for cid, reply in replies.items():
@@ -142,6 +137,12 @@ def start_take(
     return session
 
 
+def _record_start_msg(session: TakeSession, start_rig_s: float, part: int) -> tuple[Any, ...]:
+    """What a camera worker needs to record its share of the take (see rig/daemon/worker.py)."""
+    return ("record_start", str(session.take_dir), session.fps, session.min_free_bytes, start_rig_s,
+            session.compression, part)  # fmt: skip
+
+
 def continue_take(supervisor: Supervisor, events: EventBus, session: TakeSession, camera_id: str) -> None:
     """A camera's worker came back during the take: it records on, into the camera's next part file (merged
     into ``<cam>.mcap`` when the take is committed)."""
@@ -149,9 +150,7 @@ def continue_take(supervisor: Supervisor, events: EventBus, session: TakeSession
         return
     part = session.parts.get(camera_id, 0) + 1
     session.parts[camera_id] = part
-    msg = ("record_start", str(session.take_dir), session.fps, session.hardware_sync, session.min_free_bytes,
-           float("-inf"), session.compression, part)  # fmt: skip
-    if supervisor.send(camera_id, msg):
+    if supervisor.send(camera_id, _record_start_msg(session, float("-inf"), part)):
         events.publish("record_resumed", camera=camera_id, take=session.take_id, part=part)
     else:
         events.publish("alarm", alarm="record_camera_lost", camera=camera_id,
@@ -303,8 +302,3 @@ def take_sync_stats(summaries: list[CameraSummary]) -> dict[str, Any]:
             spread_us_max=round(float(spreads.max()), 2),
         )
     return out
-
-
-def wait_until(deadline_monotonic: float, stop: threading.Event) -> bool:
-    """Sleeps until the deadline; False if ``stop`` was set first."""
-    return not stop.wait(max(0.0, deadline_monotonic - time.monotonic()))

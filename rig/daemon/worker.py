@@ -10,7 +10,7 @@ Protocol over the pipe (tuples; first item the message kind):
                         ("record_started", take_dir) | ("record_failed", message), ("record_closed", summary),
                         ("record_drop", {count, reason}), ("record_disk_low", free_bytes), ("record_error", message)
   supervisor -> worker: ("stop",), ("preview",), ("fault", kind, duration_s), ("free_run",),
-                        ("record_start", take_dir, fps, hardware_sync, min_free_bytes, start_rig_s, compression,
+                        ("record_start", take_dir, fps, min_free_bytes, start_rig_s, compression,
                          part),
                         ("record_stop", stop_rig_s),
                         ("assign", [(session, sequence, trigger_index, t_rig_s), ...])
@@ -188,12 +188,11 @@ def worker_main(
                                 Path(msg[1]),
                                 stream,
                                 fps=float(msg[2]),
-                                hardware_sync=bool(msg[3]),
-                                min_free_bytes=int(msg[4]),
+                                min_free_bytes=int(msg[3]),
                                 send=send,
-                                start_rig_s=float(msg[5]),
-                                compression=str(msg[6]),
-                                part=int(msg[7]),
+                                start_rig_s=float(msg[4]),
+                                compression=str(msg[5]),
+                                part=int(msg[6]),
                             )
                             send(("record_started", msg[1]))
                         except Exception as e:  # e.g. the file exists, the disk is gone
