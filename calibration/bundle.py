@@ -12,6 +12,15 @@ until no corner is rejected or ``max_rounds`` is reached.
 
 Parameters: poses are 6-vectors (rotation vector, translation); cameras ``T_cam_ref`` (the reference camera
 held constant: the gauge), boards ``T_ref_board``; intrinsics ``[fx, fy, cx, cy, *dist]``.
+
+Unsynchronised cameras (``time_offsets``): when observations carry frame times, each camera gets one clock
+offset ``d_c`` (seconds; the reference camera's is 0), and the board of view v is seen by camera c at
+``tau = (frame_time - view_time) + d_c`` after the view's instant, moved by the view's velocity
+(``X' = Rot(tau w) X + tau u`` in the board frame, w and u from the neighbouring views' board poses, refreshed
+after every round). Webcams stamp frames on arrival, so a per-camera latency is common.
+
+Intrinsics priors (``priors``): a camera whose factory calibration is known gets a Gaussian prior residual
+``(p - p0) / sigma`` per parameter, so a session with few views cannot drag it to an unphysical optimum.
 """
 
 from __future__ import annotations
@@ -22,8 +31,8 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-import pyceres
 
+from calibration._ceres import pyceres
 from calibration.errors import CalibrationError
 from calibration.models import Intrinsics, project_params
 from calibration.observations import Observation
@@ -101,8 +110,9 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
     """Reprojection errors of all corners of one observation: params (camera pose, board pose, intrinsics)."""
 
     def __init__(
-        self, intr: Intrinsics, board_pts: F64, pixels: F64, loss: LossName, scale_px: float
-    ) -> None:
+        self, intr: Intrinsics, board_pts: F64, pixels: F64, loss: LossName, scale_px: float,
+        dt_s: float | None = None,
+    ) -> None:  # fmt: skip
         super().__init__()
         self.model, self.width, self.height = intr.model, intr.width, intr.height
         self.n_intr = intr.n_params
@@ -112,12 +122,24 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
         self.loss: LossName = loss
         self.scale_px = scale_px
         self.set_num_residuals(2 * len(pixels))
-        self.set_parameter_block_sizes([6, 6, self.n_intr])
+        # with a frame time: a 4th block (the camera's clock offset, s) and the view's board velocity
+        self.dt_s = dt_s
+        self.w, self.u = np.zeros(3), np.zeros(3)
+        self.set_parameter_block_sizes([6, 6, self.n_intr] + ([1] if dt_s is not None else []))
 
-    def raw_errors(self, cam: F64, board: F64, intr_p: F64) -> F64:
+    def moved_points(self, offset: F64 | None) -> tuple[F64, F64 | None]:
+        """Board points at this camera's instant (N, 3) and their derivative by the offset (N, 3)."""
+        if self.dt_s is None or offset is None:
+            return self.board_pts, None
+        tau = self.dt_s + float(offset[0])
+        rotated = self.board_pts @ rotvec_to_R(tau * self.w).T
+        return rotated + tau * self.u, np.cross(self.w, rotated) + self.u
+
+    def raw_errors(self, cam: F64, board: F64, intr_p: F64, offset: F64 | None = None) -> F64:
         """Unmasked, un-robustified pixel errors (N, 2)."""
         Rb, Rc = rotvec_to_R(board[:3]), rotvec_to_R(cam[:3])
-        Xc = (self.board_pts @ Rb.T + board[3:]) @ Rc.T + cam[3:]
+        Xb, _d = self.moved_points(offset)
+        Xc = (Xb @ Rb.T + board[3:]) @ Rc.T + cam[3:]
         uv, _jp, _jk = project_params(self.model, np.asarray(intr_p, dtype=np.float64), Xc, want_jac=False)
         return np.asarray(uv - self.pixels, dtype=np.float64)
 
@@ -126,7 +148,8 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
         if not (intr_p[0] > 0 and intr_p[1] > 0):
             return False
         Rb, Rc = rotvec_to_R(board[:3]), rotvec_to_R(cam[:3])
-        Xw = self.board_pts @ Rb.T + board[3:]
+        Xb, dXb = self.moved_points(parameters[3] if len(parameters) > 3 else None)
+        Xw = Xb @ Rb.T + board[3:]
         Xc = Xw @ Rc.T + cam[3:]
         if np.any(Xc[:, 2] <= 1e-6):
             return False
@@ -156,7 +179,7 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
             Jx = np.empty((n, 3, 12))  # d X_c / d (camera pose, board pose)
             Jx[:, :, 0:3] = -(Rc @ _cross_matrix_times(Xw, right_jacobian(cam[:3])))
             Jx[:, :, 3:6] = np.eye(3)
-            Jx[:, :, 6:9] = -((Rc @ Rb) @ _cross_matrix_times(self.board_pts, right_jacobian(board[:3])))
+            Jx[:, :, 6:9] = -((Rc @ Rb) @ _cross_matrix_times(Xb, right_jacobian(board[:3])))
             Jx[:, :, 9:12] = Rc
             Jpose = robust(np.matmul(Jp, Jx))
             if jacobians[0] is not None:
@@ -165,7 +188,44 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
                 jacobians[1][:] = Jpose[:, :, 6:].ravel()
         if jacobians[2] is not None:
             jacobians[2][:] = robust(Jk).ravel()
+        if len(jacobians) > 3 and jacobians[3] is not None and dXb is not None:
+            Jt = np.matmul(Jp, (dXb @ (Rc @ Rb).T)[:, :, None])  # (N, 2, 1)
+            jacobians[3][:] = robust(Jt).ravel()
         return True
+
+
+class PriorCost(pyceres.CostFunction):  # type: ignore[misc]
+    """Gaussian prior on one parameter block: residuals (p - mean) / sigma."""
+
+    def __init__(self, mean: F64, sigma: F64) -> None:
+        super().__init__()
+        self.mean, self.inv = np.asarray(mean, dtype=np.float64), 1.0 / np.asarray(sigma, dtype=np.float64)
+        self.set_num_residuals(self.mean.size)
+        self.set_parameter_block_sizes([self.mean.size])
+
+    def Evaluate(self, parameters: list[F64], residuals: F64, jacobians: list[F64 | None] | None) -> bool:
+        residuals[:] = (parameters[0] - self.mean) * self.inv
+        if jacobians is not None and jacobians[0] is not None:
+            jacobians[0][:] = np.diag(self.inv).ravel()
+        return True
+
+
+def view_velocities(T_ref_board: dict[int, F64], view_time: dict[int, float]) -> dict[int, tuple[F64, F64]]:
+    """Each view's board velocity (w rad/s, u m/s, in its board frame) from the neighbouring views' poses."""
+    from scipy.spatial.transform import Rotation
+
+    out: dict[int, tuple[F64, F64]] = {}
+    for v, T in T_ref_board.items():
+        rates = []
+        for n in (v - 1, v + 1):
+            if n in T_ref_board and n in view_time and v in view_time and view_time[n] != view_time[v]:
+                rel = invert_T(T) @ T_ref_board[n]
+                dt = view_time[n] - view_time[v]
+                rates.append(np.concatenate([Rotation.from_matrix(rel[:3, :3]).as_rotvec(), rel[:3, 3]]) / dt)
+        if rates:
+            m = np.mean(rates, axis=0)
+            out[v] = (m[:3], m[3:])
+    return out
 
 
 @dataclass
@@ -180,6 +240,9 @@ class BundleOptions:
     max_iterations: int = 50
     fix_intrinsics_of: set[str] = field(default_factory=set)
     fixed_params: tuple[int, ...] = ()  # intrinsic parameter indices held (e.g. (8,): k3 of pinhole-radtan)
+    time_offsets: bool = False  # per-camera clock offsets, for observations with frame times (see above)
+    max_offset_s: float = 0.1
+    priors: dict[str, tuple[F64, F64]] = field(default_factory=dict)  # camera -> (mean, sigma) of its params
 
 
 @dataclass
@@ -196,6 +259,7 @@ class BundleResult:
     iterations: int
     initial_cost: float
     final_cost: float
+    time_offsets_s: dict[str, float] = field(default_factory=dict)  # per camera, when estimated
 
 
 def bundle_adjust(
@@ -212,14 +276,19 @@ def bundle_adjust(
     cam_p = {c: pose_to_vec(invert_T(T)) for c, T in T_ref_cam.items()}  # T_cam_ref
     board_p = {v: pose_to_vec(T) for v, T in T_ref_board.items()}
     intr_p = {c: i.params.copy() for c, i in intrinsics.items()}
+    timed = opt.time_offsets and all(np.isfinite(o.time_s) for o in observations)
+    view_time = _view_times(observations) if timed else {}
+    offset_p = {c: np.zeros(1) for c in cam_p} if timed else {}
     problem = pyceres.Problem()
     costs: list[tuple[Observation, ViewCost]] = []
     for o in observations:
         if o.view not in board_p or o.camera_id not in cam_p:
             continue
+        dt = o.time_s - view_time[o.view] if timed else None
         cost = ViewCost(intrinsics[o.camera_id], board_points[(o.camera_id, o.view)], o.pixels, opt.loss,
-                        opt.loss_scale_px)  # fmt: skip
-        problem.add_residual_block(cost, None, [cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id]])
+                        opt.loss_scale_px, dt)  # fmt: skip
+        blocks = [cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id]]
+        problem.add_residual_block(cost, None, blocks + ([offset_p[o.camera_id]] if timed else []))
         costs.append((o, cost))
     if not costs:
         raise CalibrationError("nothing to adjust: no observation has both a camera and a board pose")
@@ -227,8 +296,31 @@ def bundle_adjust(
     for c, p in intr_p.items():
         if not opt.optimise_intrinsics or c in opt.fix_intrinsics_of:
             problem.set_parameter_block_constant(p)
-        elif opt.fixed_params:
-            problem.set_manifold(p, pyceres.SubsetManifold(p.size, list(opt.fixed_params)))
+        else:
+            if c in opt.priors:
+                p_mean, p_sigma = opt.priors[c]
+                keep = np.ones(p.size, dtype=bool)
+                keep[list(opt.fixed_params)] = False
+                problem.add_residual_block(PriorCost(p_mean, np.where(keep, p_sigma, 1.0)), None, [p])
+            if opt.fixed_params:
+                problem.set_manifold(p, pyceres.SubsetManifold(p.size, list(opt.fixed_params)))
+    for c, p in offset_p.items():
+        if c == reference:
+            problem.set_parameter_block_constant(p)
+        else:
+            problem.set_parameter_lower_bound(p, 0, -opt.max_offset_s)
+            problem.set_parameter_upper_bound(p, 0, opt.max_offset_s)
+
+    def refresh_velocities() -> None:
+        vel = view_velocities({v: vec_to_pose(b) for v, b in board_p.items()}, view_time)
+        for o, cost in costs:
+            cost.w, cost.u = vel.get(o.view, (np.zeros(3), np.zeros(3)))
+
+    def errors_of(o: Observation, cost: ViewCost) -> F64:
+        return cost.raw_errors(
+            cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id], offset_p.get(o.camera_id)
+        )
+
     so = pyceres.SolverOptions()
     so.linear_solver_type = pyceres.LinearSolverType.DENSE_SCHUR
     so.max_num_iterations = opt.max_iterations
@@ -240,6 +332,8 @@ def bundle_adjust(
     rounds = rejected = iterations = 0
     converged, message, initial_cost, final_cost = False, "", float("nan"), float("nan")
     for rounds in range(1, opt.max_rounds + 1):
+        if timed:
+            refresh_velocities()
         summary = pyceres.SolverSummary()
         pyceres.solve(so, problem, summary)
         iterations += summary.num_successful_steps + summary.num_unsuccessful_steps
@@ -248,9 +342,7 @@ def bundle_adjust(
         final_cost = float(summary.final_cost)
         converged = summary.termination_type == pyceres.TerminationType.CONVERGENCE
         message = str(summary.message)
-        errs = [
-            cost.raw_errors(cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id]) for o, cost in costs
-        ]
+        errs = [errors_of(o, cost) for o, cost in costs]
         norms = np.concatenate(
             [np.linalg.norm(e, axis=1)[cost.mask] for e, (_o, cost) in zip(errs, costs, strict=True)]
         )
@@ -271,7 +363,7 @@ def bundle_adjust(
     inlier: dict[tuple[str, int], npt.NDArray[np.bool_]] = {}
     for o, cost in costs:
         key = (o.camera_id, o.view)
-        errors[key] = cost.raw_errors(cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id])
+        errors[key] = errors_of(o, cost)
         inlier[key] = cost.mask.copy()
     return BundleResult(
         T_ref_cam={c: invert_T(vec_to_pose(p)) for c, p in cam_p.items()},
@@ -289,4 +381,13 @@ def bundle_adjust(
         iterations=iterations,
         initial_cost=initial_cost,
         final_cost=final_cost,
+        time_offsets_s={c: float(p[0]) for c, p in offset_p.items()},
     )
+
+
+def _view_times(observations: list[Observation]) -> dict[int, float]:
+    """Each view's instant: the mean frame time of the cameras that saw the board in it."""
+    acc: dict[int, list[float]] = {}
+    for o in observations:
+        acc.setdefault(o.view, []).append(o.time_s)
+    return {v: float(np.mean(t)) for v, t in acc.items()}

@@ -196,3 +196,39 @@ def initialise(
         (cams[i], cams[j]): int(inliers[i, j]) for i in range(n) for j in range(i + 1, n) if inliers[i, j]
     }
     return InitialGuess(T_ref_cam, T_ref_board, pairs, tree)
+
+
+def frame_shifts(
+    obs: ObservationSet,
+    intrinsics: dict[str, Intrinsics],
+    target: AprilGridTarget | CharucoTarget,
+    shifts: tuple[int, ...] = (-1, 0, 1),
+) -> dict[str, dict[int, tuple[float, int]]]:
+    """How well each camera's board poses agree with the other cameras' when its views are relabelled by ``s``
+    sync sets (its frame of view v put in view v + s): {camera: {s: (median rotation disagreement in degrees
+    of the per-view relative pose estimates from their consensus, number of estimates)}}. A camera whose
+    frames are a whole sync set late or early in the sync table agrees far better at that shift than at 0."""
+    poses: dict[tuple[str, int], F64] = {}
+    for o in obs.observations:
+        pc = board_pose_candidates(intrinsics[o.camera_id], o, target)
+        if pc.T_cam_board and not pc.ambiguous:
+            poses[(o.camera_id, o.view)] = pc.T_cam_board[0]
+    out: dict[str, dict[int, tuple[float, int]]] = {}
+    for cam in obs.camera_ids:
+        out[cam] = {}
+        for s in shifts:
+            devs: list[float] = []
+            for d in obs.camera_ids:
+                est = [
+                    poses[(d, v + s)] @ invert_T(T)
+                    for (c, v), T in poses.items()
+                    if c == cam and d != cam and (d, v + s) in poses
+                ]
+                if len(est) < 3:
+                    continue
+                mean, _k = _robust_mean_pose(est, np.ones(len(est)), 2.0, 0.05)
+                R = np.stack([e[:3, :3] for e in est])
+                cosang = (np.trace(np.einsum("ji,njk->nik", mean[:3, :3], R), axis1=1, axis2=2) - 1.0) / 2.0
+                devs.extend(np.rad2deg(np.arccos(np.clip(cosang, -1.0, 1.0))).tolist())
+            out[cam][s] = (float(np.median(devs)) if devs else float("nan"), len(devs))
+    return out

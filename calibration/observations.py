@@ -14,7 +14,7 @@ import json
 import logging
 import re
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -47,6 +47,7 @@ class Observation:
     view: int  # sync index: views with the same number were taken at the same instant
     corner_ids: I32  # (N,) ascending
     pixels: F64  # (N, 2) distorted pixel coordinates
+    time_s: float = float("nan")  # the frame's capture time (s) from the sync table, when it has one
 
     def __len__(self) -> int:
         return int(self.corner_ids.shape[0])
@@ -87,6 +88,7 @@ class ObservationSet:
             "observations": [
                 {"camera_id": o.camera_id, "view": o.view, "corner_ids": o.corner_ids.tolist(),
                  "pixels": np.round(o.pixels, 4).tolist()}
+                | ({"time_s": o.time_s} if np.isfinite(o.time_s) else {})
                 for o in self.observations
             ],
         }  # fmt: skip
@@ -101,6 +103,7 @@ class ObservationSet:
                     int(o["view"]),
                     np.asarray(o["corner_ids"], dtype=np.int32),
                     np.asarray(o["pixels"], dtype=np.float64).reshape(-1, 2),
+                    float(o.get("time_s", float("nan"))),
                 )
                 for o in data["observations"]  # type: ignore[attr-defined]
             ]
@@ -185,6 +188,24 @@ def read_sync_table(path: Path) -> dict[str, dict[int, int]]:
     if not table:
         raise InputError(f"sync table {path} has no rows")
     return table
+
+
+def read_frame_times(path: Path) -> dict[tuple[str, int], float]:
+    """The ``frame_time`` column of a sync table (s): {(camera id, sync index): time}; empty without one."""
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            if reader.fieldnames is None or "frame_time" not in reader.fieldnames:
+                return {}
+            out: dict[tuple[str, int], float] = {}
+            for i, row in enumerate(reader, start=2):
+                try:
+                    out[(str(row["cam_id"]).strip(), int(row["sync_index"]))] = float(row["frame_time"])
+                except ValueError as e:
+                    raise InputError(f"{path} line {i}: frame_time must be a number of seconds ({e})") from e
+    except OSError as e:
+        raise InputError(f"cannot read sync table {path}: {e}") from e
+    return out
 
 
 def _camera_key(name: str, table: dict[str, dict[int, int]] | None) -> str:
@@ -287,4 +308,10 @@ def from_folder(
         if has_videos
         else iter_image_folder_frames(folder, table, every=every)
     )
-    return detect_views(target, frames, min_corners=min_corners)
+    obs = detect_views(target, frames, min_corners=min_corners)
+    times = read_frame_times(table_path) if table_path is not None else {}
+    if times:
+        obs.observations = [
+            replace(o, time_s=times.get((o.camera_id, o.view), float("nan"))) for o in obs.observations
+        ]
+    return obs

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -22,7 +22,7 @@ import numpy.typing as npt
 from calibration.bundle import BundleOptions, BundleResult, LossName, bundle_adjust
 from calibration.errors import CalibrationError
 from calibration.graph import CoVisibility, check_connected
-from calibration.init import InitialGuess, initialise
+from calibration.init import InitialGuess, frame_shifts, initialise
 from calibration.intrinsics import IntrinsicsResult, calibrate_camera
 from calibration.models import CameraModelName, Intrinsics
 from calibration.observations import ObservationSet
@@ -45,6 +45,10 @@ class SolveOptions:
     optimise_intrinsics: bool = True
     fix_k3: bool = False  # pinhole-radtan with k3 = 0 (Kalibr's radtan, ROS plumb_bob with 4 terms)
     factory: dict[str, Intrinsics] = field(default_factory=dict)  # device calibrations to start from
+    factory_prior: bool = True  # start the BA from them and keep them as a Gaussian prior (sigmas below)
+    factory_sigma_f: float = 0.01  # focal lengths, relative
+    factory_sigma_c_px: float = 10.0  # principal point
+    factory_sigma_dist: float = 0.02  # each distortion coefficient
     fixed_intrinsics: dict[str, Intrinsics] = field(default_factory=dict)  # known, not estimated
     reference: str | None = None
     world: WorldFrameSpec | None = None
@@ -56,6 +60,11 @@ class SolveOptions:
     max_intrinsic_views: int = 40
     fail_rms_px: float = 5.0  # any camera above this: SolveError
     warn_rms_px: float = 1.0  # above this, or 3x the rig's median: a warning
+    time_offsets: bool = False  # per-camera clock offsets from the frame times (bundle.py), when all have one
+    fix_frame_shifts: bool = (
+        False  # relabel a camera whose frames are a whole sync set off (init.frame_shifts)
+    )
+    frame_shift_gain: float = 2.0  # ... when its poses agree this many times better at that shift
 
 
 @dataclass
@@ -77,6 +86,7 @@ class CalibrationResult:
     timings_s: dict[str, float]
     observations: ObservationSet
     model: CameraModelName
+    time_offsets_s: dict[str, float] = field(default_factory=dict)  # per camera, when estimated
 
     def overall(self) -> dict[str, float]:
         errs = [e for e in self.bundle.errors.values()]
@@ -132,8 +142,13 @@ def solve(
             cid, obs.by_camera(cid), target, obs.image_sizes[cid], opt.model,
             factory=opt.factory.get(cid), max_views=opt.max_intrinsic_views, fix_k3=opt.fix_k3,
         )  # fmt: skip
+        if cid in opt.factory and opt.factory_prior:
+            intr_init[cid] = _start_within_prior(intr_init[cid], opt.factory[cid], opt)
     intrinsics = {c: r.intrinsics for c, r in intr_init.items()}
     timings["intrinsics"] = time.perf_counter() - t
+    shifted: dict[str, int] = {}
+    if opt.fix_frame_shifts:
+        obs, shifted = _fix_frame_shifts(obs, intrinsics, target, opt.frame_shift_gain)
     # initialisation
     t = time.perf_counter()
     guess = initialise(obs, intrinsics, target, cov, reference=ref)
@@ -142,6 +157,12 @@ def solve(
     t = time.perf_counter()
     board_pts = {(o.camera_id, o.view): target.board_points(o.corner_ids) for o in obs.observations}
     fixed = set(opt.fixed_intrinsics)
+    timed = opt.time_offsets and _has_times(obs)
+    priors = {
+        c: _factory_prior(opt.factory[c].with_model(opt.model), opt)
+        for c in opt.factory
+        if opt.factory_prior and c in intrinsics and c not in fixed
+    }
     stage1 = bundle_adjust(
         obs.observations, board_pts, intrinsics, guess.T_ref_cam, guess.T_ref_board, ref,
         BundleOptions(optimise_intrinsics=False, loss=opt.loss, loss_scale_px=max(opt.loss_scale_px, 2.0),
@@ -152,11 +173,17 @@ def solve(
         obs.observations, board_pts, stage1.intrinsics, stage1.T_ref_cam, stage1.T_ref_board, ref,
         BundleOptions(optimise_intrinsics=opt.optimise_intrinsics, loss=opt.loss, loss_scale_px=opt.loss_scale_px,
                       reject_sigma=opt.reject_sigma, max_rounds=opt.max_rounds, fix_intrinsics_of=fixed,
-                      fixed_params=(8,) if opt.fix_k3 and opt.model == "pinhole-radtan" else ()),
+                      fixed_params=(8,) if opt.fix_k3 and opt.model == "pinhole-radtan" else (),
+                      time_offsets=timed, priors=priors),
     )  # fmt: skip
     timings["bundle"] = time.perf_counter() - t
     stats = {c: reprojection_stats(result.errors, result.inlier, c) for c in obs.camera_ids}
     warnings = _diagnose(stats, result, opt)
+    warnings += [
+        f"{c}: its frames are {abs(s)} sync set(s) {'late' if s < 0 else 'early'} in the sync table (its board "
+        f"poses agree with the other cameras' only when moved {s:+d}): relabelled; fix the sync table / trigger"
+        for c, s in shifted.items()
+    ]
     # world frame
     T_world_ref = np.eye(4)
     world_from = f"camera {ref}"
@@ -181,8 +208,76 @@ def solve(
         target=target, camera_ids=list(obs.camera_ids), reference=ref, intrinsics=result.intrinsics, T_world_cam=T_world_cam,
         T_world_board=T_world_board, reprojection=stats, board_distance_mm=dist, covisibility=cov,
         intrinsics_init=intr_init, bundle=result, init=guess, world_from=world_from, warnings=warnings,
-        timings_s=timings, observations=obs, model=opt.model,
+        timings_s=timings, observations=obs, model=opt.model, time_offsets_s=result.time_offsets_s,
     )  # fmt: skip
+
+
+def _fix_frame_shifts(
+    obs: ObservationSet,
+    intrinsics: dict[str, Intrinsics],
+    target: AprilGridTarget | CharucoTarget,
+    gain: float,
+) -> tuple[ObservationSet, dict[str, int]]:
+    """Observations with each camera found a whole sync set off moved to the views it belongs to."""
+    scores = frame_shifts(obs, intrinsics, target)
+    shifted: dict[str, int] = {}
+    for c, sc in scores.items():
+        zero = sc[0][0]
+        best = min((s for s in sc if s != 0 and np.isfinite(sc[s][0])), key=lambda s: sc[s][0], default=None)
+        if best is not None and np.isfinite(zero) and sc[best][1] >= 3 and sc[best][0] * gain < zero:
+            shifted[c] = best
+    if not shifted or len(shifted) == len(obs.camera_ids):
+        return obs, {}
+    period = 0.0
+    vt: dict[int, list[float]] = {}
+    for o in obs.observations:
+        vt.setdefault(o.view, []).append(o.time_s)
+    views = sorted(vt)
+    if len(views) > 1 and all(np.isfinite(o.time_s) for o in obs.observations):
+        period = float(np.median(np.diff([np.mean(vt[v]) for v in views]) / np.diff(views)))
+    moved = [
+        replace(o, view=o.view + shifted[o.camera_id], time_s=o.time_s + shifted[o.camera_id] * period)
+        if o.camera_id in shifted else o
+        for o in obs.observations
+    ]  # fmt: skip
+    log.warning("frame shifts found (camera: sync sets): %s", shifted)
+    return ObservationSet(list(obs.camera_ids), dict(obs.image_sizes), moved), shifted
+
+
+def _has_times(obs: ObservationSet) -> bool:
+    """Every observation has a frame time and some view was seen by two cameras at different times."""
+    if not obs.observations or not all(np.isfinite(o.time_s) for o in obs.observations):
+        return False
+    times: dict[int, set[float]] = {}
+    for o in obs.observations:
+        times.setdefault(o.view, set()).add(o.time_s)
+    return any(len(t) > 1 for t in times.values())
+
+
+def _start_within_prior(found: IntrinsicsResult, factory: Intrinsics, opt: SolveOptions) -> IntrinsicsResult:
+    """The calibrated start, or the factory calibration where the former strays beyond 3 prior sigmas."""
+    mean, sigma = _factory_prior(factory.with_model(opt.model), opt)
+    dev = np.abs(found.intrinsics.params - mean) / sigma
+    if opt.fix_k3 and opt.model == "pinhole-radtan":
+        dev[8] = 0.0
+    if found.source == "factory" or float(dev.max()) <= 3.0:
+        return found
+    start = mean.copy()
+    if opt.fix_k3 and opt.model == "pinhole-radtan":
+        start[8] = 0.0
+    log.info("%s: calibrated intrinsics %.0f sigmas from the factory's: starting from the factory's",
+             found.camera_id, float(dev.max()))  # fmt: skip
+    intr = Intrinsics.from_params(opt.model, factory.width, factory.height, start)
+    return IntrinsicsResult(found.camera_id, intr, found.rms_px, found.views_used, "factory")
+
+
+def _factory_prior(intr: Intrinsics, opt: SolveOptions) -> tuple[F64, F64]:
+    """Mean and sigma of a factory calibration's parameters ``[fx, fy, cx, cy, *dist]``."""
+    p = intr.params
+    sigma = np.full(p.size, opt.factory_sigma_dist)
+    sigma[:2] = opt.factory_sigma_f * np.abs(p[:2])
+    sigma[2:4] = opt.factory_sigma_c_px
+    return p.copy(), sigma
 
 
 def _ranges(values: list[int]) -> str:

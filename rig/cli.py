@@ -219,6 +219,13 @@ def sim_take(
     take: Annotated[
         str | None, typer.Option("--take", help="take name (default: sim-<scenario>-<time>)")
     ] = None,
+    target: Annotated[
+        str | None,
+        typer.Option(
+            help="calibration scenario: the board's target, a configs/targets/ NAME or a YAML FILE "
+            "(default: aprilgrid-6x6)"
+        ),
+    ] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Write a take straight from the simulated world (with ground truth in gt/), faster than real time."""
@@ -227,10 +234,13 @@ def sim_take(
 
     if scenario not in ("subject", "calibration"):
         raise typer.BadParameter(f"scenario must be subject or calibration, got {scenario!r}")
+    if target is not None and scenario != "calibration":
+        raise typer.BadParameter("--target sets the carried board: use it with --scenario calibration")
     rig = load_rig_config(config)
     name = take or f"sim-{scenario}-{time.strftime('%Y%m%d-%H%M%S')}"
     t0 = time.perf_counter()
-    manifest = write_sim_take(rig, out, name, scenario, frames, base_dir=config.parent)  # type: ignore[arg-type]
+    manifest = write_sim_take(rig, out, name, scenario, frames, base_dir=config.parent,  # type: ignore[arg-type]
+                              target=target or "aprilgrid-6x6")  # fmt: skip
     elapsed = time.perf_counter() - t0
     if as_json:
         print(json.dumps({"take": str(out / name), "seconds": round(elapsed, 2), **manifest.model_dump(mode="json")},

@@ -196,6 +196,9 @@ def register(app: typer.Typer) -> None:
         no_args_is_help=True, help="Calibrate the rig: print targets, solve, report, export."
     )
     app.add_typer(cal_app, name="calibrate")
+    from rig import cli_wizard
+
+    cli_wizard.register(cal_app)
 
     @cal_app.command("target")
     def target_cmd(

@@ -139,6 +139,27 @@ class LensConfig(Frozen):
     )
 
 
+class DepthErrorConfig(Frozen):
+    """A depth calibration error of a simulated camera: measured = scale * true + bias, then shifted."""
+
+    scale: float = Field(
+        1.0, gt=0.8, lt=1.25, description="depth scale error, multiplicative (1.01 reads 1 % too far)"
+    )
+    bias_mm: float = Field(0.0, ge=-200, le=200, description="depth offset added to every reading, mm")
+    shift_px: tuple[int, int] = Field(
+        (0, 0),
+        description="depth map misaligned from colour: its content moved by (du, dv) whole depth pixels "
+        "(right, down); uncovered pixels read 0 (invalid)",
+    )
+
+    @field_validator("shift_px")
+    @classmethod
+    def _small_shift(cls, shift: tuple[int, int]) -> tuple[int, int]:
+        if max(abs(shift[0]), abs(shift[1])) > 32:
+            raise ValueError(f"shift_px must stay within 32 pixels, got {list(shift)}")
+        return shift
+
+
 class StereoNoiseConfig(Frozen):
     """The simulated stereo depth engine's error model."""
 
@@ -150,6 +171,10 @@ class StereoNoiseConfig(Frozen):
         0.35, ge=0, le=1, description="share of depth-edge pixels flying between surfaces"
     )
     random_hole_prob: float = Field(0.002, ge=0, le=1, description="share of other pixels lost at random")
+    depth_error: DepthErrorConfig = Field(
+        DepthErrorConfig(),
+        description="depth scale, bias and misalignment errors injected (none by default), recorded in gt/",
+    )
 
 
 class SimTimingConfig(Frozen):

@@ -52,7 +52,7 @@ def _clip_key(rig: RigConfig, camera_id: str, n_frames: int, fps: float) -> str:
         ),
         "n": n_frames,
         "fps": fps,
-        "v": 1,
+        "v": 2,
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
 
@@ -69,21 +69,26 @@ def load_or_render_clip(
     if path.is_file():
         try:
             with np.load(path, allow_pickle=False) as data:
-                jpegs = tuple(bytes(data[f"jpeg{i}"].tobytes()) for i in range(n_frames))
-                depths = tuple(np.ascontiguousarray(data[f"depth{i}"]) for i in range(n_frames))
+                order = [int(i) for i in data["order"]]
+                n_unique = max(order) + 1
+                jpegs = [bytes(data[f"jpeg{i}"].tobytes()) for i in range(n_unique)]
+                depths = [np.ascontiguousarray(data[f"depth{i}"]) for i in range(n_unique)]
             for d in depths:
                 d.flags.writeable = False
-            return Clip(0.0, fps, jpegs, depths)
+            return Clip(0.0, fps, tuple(jpegs[i] for i in order), tuple(depths[i] for i in order))
         except (OSError, KeyError, ValueError) as e:
             log.warning("clip cache %s unreadable (%s): rendering again", path, e)
     t0 = time.monotonic()
     clip = make_sim().render_clips(n_frames, fps=fps, camera_ids=[camera_id])[camera_id]
-    log.info("rendered %d-frame clip for %s in %.1f s", n_frames, camera_id, time.monotonic() - t0)
+    log.info("rendered %d-frame clip for %s in %.1f s", len(clip), camera_id, time.monotonic() - t0)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays: dict[str, np.ndarray] = {}
+    # repeated frames (a time-lapse clip's holds) are the same objects: store each once, plus the order
+    unique: dict[int, int] = {}
+    order = [unique.setdefault(id(j), len(unique)) for j in clip.colour_jpeg]
+    arrays: dict[str, np.ndarray] = {"order": np.asarray(order, dtype=np.int32)}
     for i, (j, d) in enumerate(zip(clip.colour_jpeg, clip.depth_mm, strict=True)):
-        arrays[f"jpeg{i}"] = np.frombuffer(j, dtype=np.uint8)
-        arrays[f"depth{i}"] = d
+        arrays.setdefault(f"jpeg{order[i]}", np.frombuffer(j, dtype=np.uint8))
+        arrays.setdefault(f"depth{order[i]}", d)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
     with os.fdopen(fd, "wb") as fh:
         np.savez(fh, **arrays)  # type: ignore[arg-type]

@@ -21,6 +21,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from rig import __version__
+from rig.daemon.api_calibration import add_calibration_routes
 from rig.daemon.core import Daemon
 from rig.daemon.state import TransitionError
 from rig.errors import DeviceError, RigError
@@ -200,5 +201,6 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
             stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
         )
 
+    add_calibration_routes(app, daemon, guarded)
     add_web_routes(app, token)  # the operator's page at / (docs/web.md)
     return app

@@ -10,6 +10,7 @@ from typing import Any
 
 from rig import __version__
 from rig.config import RigConfig, SimCameraConfig
+from rig.daemon.calibcontrol import CalibrationControl
 from rig.daemon.events import EventBus
 from rig.daemon.state import RigState, StateMachine
 from rig.daemon.supervisor import Supervisor
@@ -44,6 +45,7 @@ class Daemon:
         self._last_pairing = 0.0
         self._command_lock = threading.Lock()  # one operator command at a time: no interleaved transitions
         self._stop = threading.Event()
+        self.calibration = CalibrationControl(self)
         self._stats_thread = threading.Thread(target=self._stats_loop, name="stats", daemon=True)
         self._stats_thread.start()
         self.events.publish("daemon_started", rig=rig.name, version=__version__)
@@ -76,6 +78,7 @@ class Daemon:
                     trigger=trigger,
                     on_record=self._on_record,
                     on_ready=self._on_camera_ready,
+                    on_detection=self.calibration.on_detection,
                 )
                 self.sync.on_assigned = self._on_assigned
                 self.sync.on_sets = self._on_sets
@@ -94,6 +97,8 @@ class Daemon:
         with self._command_lock:
             if self.machine.state is RigState.RECORDING:
                 self._finish_take("stream stopped")
+            if self.calibration.session is not None and self.calibration.session.state == "collecting":
+                self.calibration.session.cancel()
             self.machine.transition(RigState.STOPPING)
             self.events.publish("state", state=RigState.STOPPING.value)
             try:
@@ -131,7 +136,7 @@ class Daemon:
                 take_id=take_id,
                 notes=notes,
                 rig_config=self.rig.model_dump(mode="json"),
-                calibration=None,
+                calibration=self.calibration.current_for_take(),
                 duration_s=duration_s,
                 fps=sync.fps,
                 hardware_sync=hardware,
@@ -198,11 +203,13 @@ class Daemon:
             route_assignments(sup, take, batches)
 
     def _on_camera_ready(self, camera_id: str) -> None:
+        self.calibration.on_ready(camera_id)
         take, sup = self.take, self.supervisor
         if take is not None and sup is not None:
             continue_take(sup, self.events, take, camera_id)
 
     def _on_sets(self, sets: list[Any]) -> None:
+        self.calibration.on_sets(sets)
         take, sup = self.take, self.supervisor
         if take is not None and sup is not None:
             route_set_keys(sup, take, sets)
@@ -421,7 +428,21 @@ class Daemon:
             "last_take": self.last_take,
             "takes_dir": str(self.takes_dir()),
             "sync": self.sync.snapshot() if self.sync is not None and self.supervisor is not None else None,
+            "calibration": self._calibration_info(),
+            "calibration_session": self._session_brief(),
         }
+
+    def _calibration_info(self) -> dict[str, Any] | None:
+        try:
+            return self.calibration.store.info()
+        except (RigError, KeyError, OSError) as e:  # a damaged store must not break the status
+            return {"error": str(e)}
+
+    def _session_brief(self) -> dict[str, Any] | None:
+        s = self.calibration.session
+        if s is None:
+            return None
+        return {"id": s.session_id, "mode": s.mode, "state": s.state, "message": s.message}
 
     def _box_status(self) -> dict[str, Any] | None:
         cfg = self.rig.trigger_box

@@ -11,6 +11,9 @@ from pathlib import Path
 
 import uvicorn
 
+# pyceres now, on the main thread, before uvicorn installs its signal handlers: imported at the first solve (on
+# a solve thread) it would replace the SIGTERM handler, and SIGTERM would kill the daemon without a clean stop
+import calibration._ceres  # noqa: F401
 from rig.config import RigConfig
 from rig.daemon.api import create_app
 from rig.daemon.core import Daemon

@@ -100,6 +100,7 @@ class Supervisor:
         trigger: tuple[float, float] | None = None,
         on_record: Callable[[str, str, Any], None] | None = None,
         on_ready: Callable[[str], None] | None = None,
+        on_detection: Callable[[str, int, dict[str, Any]], None] | None = None,
     ) -> None:
         self.rig = rig
         self.events = events
@@ -111,6 +112,7 @@ class Supervisor:
         #: (camera_id, kind, payload) for record_drop / record_disk_low / record_error
         self.on_record = on_record
         self.on_ready = on_ready  # (camera_id) whenever a worker (re)started and is streaming
+        self.on_detection = on_detection  # (camera_id, view, result) from calibration sessions
         self.trigger = trigger  # (rig time of pulse 0, period) of the built-in trigger box, for sim cameras
         self._ctx = mp.get_context("spawn")
         self._lock = threading.RLock()
@@ -256,6 +258,11 @@ class Supervisor:
         elif kind in ("record_started", "record_failed", "record_closed"):
             w.reply = msg
             w.reply_event.set()
+        elif kind == "detection" and self.on_detection is not None:
+            try:
+                self.on_detection(w.camera_id, int(msg[1]), msg[2])
+            except Exception:
+                log.exception("calibration session failed on a detection from %s", w.camera_id)
         elif kind in ("record_drop", "record_disk_low", "record_error") and self.on_record is not None:
             try:
                 self.on_record(w.camera_id, kind, msg[1])

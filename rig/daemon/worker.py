@@ -8,12 +8,14 @@ Protocol over the pipe (tuples; first item the message kind):
   worker -> supervisor: ("ready", info), ("frames", [meta, ...]), ("heartbeat", health), ("preview", jpeg|None),
                         ("error", message), ("fault_ok", kind),
                         ("record_started", take_dir) | ("record_failed", message), ("record_closed", summary),
+                        ("detection", view, result) (calibration sessions: rig/daemon/detector.py),
                         ("record_drop", {count, reason}), ("record_disk_low", free_bytes), ("record_error", message)
   supervisor -> worker: ("stop",), ("preview",), ("fault", kind, duration_s), ("free_run",),
                         ("record_start", take_dir, fps, min_free_bytes, start_rig_s, compression,
                          part),
                         ("record_stop", stop_rig_s),
-                        ("assign", [(session, sequence, trigger_index, t_rig_s), ...])
+                        ("assign", [(session, sequence, trigger_index, t_rig_s), ...]),
+                        ("detect_target", target_json | None), ("detect", view, session, sequence)
 
 While a take records, the camera's frames go to a :class:`rig.daemon.recorder.CameraRecorder` in this process
 (they never cross the pipe); only their timestamps go to the daemon, which sends trigger indices back.
@@ -35,6 +37,7 @@ from typing import Any
 from capture.manifest import CameraStream
 from rig import __version__
 from rig.config import RigConfig
+from rig.daemon.detector import WorkerDetector
 from rig.daemon.recorder import CameraRecorder, camera_stream
 from rig.packets import FramePacket
 
@@ -115,10 +118,12 @@ def worker_main(
     latest_jpeg: list[bytes | None] = [None]
     recorder: CameraRecorder | None = None
     stream = _stream_info(rig, camera_id, camera)
+    detector = WorkerDetector(send)
 
     def sink(packet: FramePacket) -> None:
         nonlocal dropped
         latest_jpeg[0] = packet.colour_jpeg
+        detector.offer(packet)
         rec = recorder
         if rec is not None:
             rec.offer(packet)
@@ -176,6 +181,10 @@ def worker_main(
                     send(("preview", latest_jpeg[0]))
                 elif kind == "fault":
                     _inject(camera, msg[1], float(msg[2]), send)
+                elif kind == "detect_target":
+                    detector.set_target(msg[1])
+                elif kind == "detect":
+                    detector.request(int(msg[1]), int(msg[2]), int(msg[3]))
                 elif kind == "assign":
                     if recorder is not None:
                         recorder.assign(msg[1])
@@ -231,6 +240,7 @@ def worker_main(
         log.warning("supervisor went away; %s stops", camera_id)
     finally:
         stop.set()
+        detector.close()
         camera.stop()
         if recorder is not None and not recorder.stopped:  # the daemon is gone: finish the file properly
             recorder.stop()

@@ -115,6 +115,16 @@ class CarriedBoardMotion(BaseModel):
         description="Poses aimed at each camera per lap (the first square to it, the others tilted); "
         "then one pose between it and the next camera.",
     )
+    between_poses: int = Field(
+        1, ge=0, le=10, description="Poses per lap facing between two neighbouring cameras (seen by both)."
+    )
+    between_tilt_deg: float | None = Field(
+        None,
+        ge=0,
+        lt=85,
+        description="Largest tilt of those shared poses; None: max_tilt_deg. Small values keep the board "
+        "readable by both cameras (cameras 90 degrees apart see a square shared pose at 45 degrees each).",
+    )
     hold_probability: float = Field(0.4, ge=0, le=1, description="Chance the operator holds still at a pose.")
     hold_range_s: Range = Field((0.5, 2.0), description="How long a hold lasts, seconds.")
 
@@ -292,7 +302,9 @@ def carried_trajectory(
             yield cam + rng.uniform(-0.05, 0.05), square
             for _ in range(int(rng.integers(lo, hi + 1)) - 1):
                 yield cam + rng.uniform(-0.35, 0.35), tilted
-            yield cam + 0.5 + rng.uniform(-0.1, 0.1), (0.0, cfg.max_tilt_deg)  # seen by two neighbours
+            shared = (0.0, cfg.max_tilt_deg if cfg.between_tilt_deg is None else cfg.between_tilt_deg)
+            for _ in range(cfg.between_poses):
+                yield cam + 0.5 + rng.uniform(-0.1, 0.1), shared  # seen by two neighbours
             cam += 1
 
     steps = plan()

@@ -113,6 +113,31 @@ class SimRig:
             else:
                 yield dev.make_packet(rec, depth, colour_bgr=colour)
 
+    def clip_plan(self, n_frames: int, fps: float) -> tuple[list[float], list[int]]:
+        """What a live clip shows: the world times to render and, per replayed frame, which render.
+
+        Normally ``n_frames`` consecutive instants. With a carried calibration board the clip is a time-lapse
+        of the operator instead (a live clip of a few seconds would show a handful of poses): each of the first
+        ``n_frames`` poses the operator reaches is held for 0.7 s, then the board jumps to the next, so the rig
+        sees as many distinct board poses as a real session would (the first frames after a jump differ from
+        the last ones before it: to a detector, the board moved).
+        """
+        from rig.sim.board import CalibrationBoard, CarriedBoardMotion
+
+        boards = [
+            o
+            for o in self.world.objects
+            if isinstance(o, CalibrationBoard) and isinstance(o.motion, CarriedBoardMotion)
+        ]
+        if not boards:
+            return [i / fps for i in range(n_frames)], list(range(n_frames))
+        traj = boards[0].trajectory
+        moved = np.ones(len(traj.times_s), dtype=bool)  # a hold repeats its keyframe: keep the pose once
+        moved[1:] = np.linalg.norm(np.diff(traj.positions_m, axis=0), axis=1) > 1e-9
+        keys = np.asarray(traj.times_s, dtype=np.float64)[moved][:n_frames]
+        hold = max(1, round(0.7 * fps))
+        return [float(t) for t in keys], [k for k in range(len(keys)) for _ in range(hold)]
+
     def render_clips(
         self,
         n_frames: int,
@@ -120,7 +145,7 @@ class SimRig:
         jpeg_quality: int = 90,
         camera_ids: list[str] | None = None,
     ) -> dict[str, Clip]:
-        """Pre-renders ``n_frames`` of every camera for real-time replay (the clip loops).
+        """Pre-renders every camera's live clip (see ``clip_plan``; the clip loops).
 
         All cameras are rendered instant by instant, so each instant's world is posed and traced once.
         """
@@ -128,10 +153,11 @@ class SimRig:
             self.config.trigger_box.rate_hz if self.config.trigger_box else self.config.cameras[0].fps
         )
         ids = list(self.devices) if camera_ids is None else camera_ids
+        times, order = self.clip_plan(n_frames, rate)
         jpegs: dict[str, list[bytes]] = {c: [] for c in ids}
         depths: dict[str, list[U16]] = {c: [] for c in ids}
-        for i in range(n_frames):
-            frames, _ = self.world.render(i / rate, ids)
+        for t in times:
+            frames, _ = self.world.render(t, ids)
             for cam_id, f in frames.items():
                 jpegs[cam_id].append(encode_jpeg(f.colour_bgr, jpeg_quality))
                 depth = np.array(
@@ -139,7 +165,10 @@ class SimRig:
                 )
                 depth.flags.writeable = False
                 depths[cam_id].append(depth)
-        return {c: Clip(0.0, rate, tuple(jpegs[c]), tuple(depths[c])) for c in ids}
+        return {
+            c: Clip(0.0, rate, tuple(jpegs[c][i] for i in order), tuple(depths[c][i] for i in order))
+            for c in ids
+        }
 
     def replay(self, clips: dict[str, Clip], sink: Callable[[FramePacket], None]) -> RealtimeReplay:
         """A real-time replay of pre-rendered clips through every device's timing model (call .start())."""

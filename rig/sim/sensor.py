@@ -7,7 +7,8 @@ Depth (aligned to colour, in millimetres as StereoDepth outputs it): noise lives
 depth error grows as z^2 / (f * B); disparity is quantised to the sub-pixel step, depth to whole millimetres.
 Points that either stereo imager cannot see are holes (the occlusion shadow beside every depth edge); at the
 edges themselves some pixels are lost and some "fly" between foreground and background; readings outside the
-range limits are invalid (0), as on the device.
+range limits are invalid (0), as on the device. A depth calibration error (scale, bias, a misalignment to
+colour) can be injected: it applies to the measured depth, as on a real sensor with a miscalibrated pair.
 """
 
 from __future__ import annotations
@@ -89,6 +90,20 @@ class ColourSensorModel:
         return np.ascontiguousarray(_SRGB_LUT[codes[..., ::-1]])
 
 
+def shift_image(image: U16, shift_px: tuple[int, int]) -> U16:
+    """``image`` with its content moved by (du, dv) whole pixels (right, down); uncovered pixels are 0."""
+    du, dv = shift_px
+    if du == 0 and dv == 0:
+        return image
+    h, w = image.shape
+    out = np.zeros_like(image)
+    if abs(du) < w and abs(dv) < h:
+        out[max(dv, 0) : h + min(dv, 0), max(du, 0) : w + min(du, 0)] = image[
+            max(-dv, 0) : h + min(-dv, 0), max(-du, 0) : w + min(-du, 0)
+        ]
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class StereoDepthModel:
     """The stereo pair and StereoDepth engine, as seen in the depth image aligned to colour."""
@@ -104,6 +119,9 @@ class StereoDepthModel:
     edge_flying_prob: float = 0.35
     random_hole_prob: float = 0.002
     enabled_noise: bool = True
+    depth_scale: float = 1.0  # injected calibration error: measured = scale * depth + bias
+    depth_bias_m: float = 0.0
+    depth_shift_px: tuple[int, int] = (0, 0)  # (du, dv): the depth map's content moves right/down
 
     def sigma_z_m(self, z_m: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Standard deviation of depth at distance z (first order): z^2 sigma_d / (f B)."""
@@ -125,9 +143,11 @@ class StereoDepthModel:
         if self.enabled_noise:
             depth, valid = self._edge_artefacts(depth, valid, z, rng)
             valid &= rng.random(z.shape) >= self.random_hole_prob
+        if self.depth_scale != 1.0 or self.depth_bias_m != 0.0:
+            depth = depth * self.depth_scale + self.depth_bias_m
         valid &= (depth >= self.min_depth_m) & (depth <= self.max_depth_m)
         mm = np.where(valid, np.round(depth * 1000.0), 0.0)
-        return np.clip(mm, 0, 65535).astype(np.uint16)
+        return shift_image(np.clip(mm, 0, 65535).astype(np.uint16), self.depth_shift_px)
 
     def _edge_artefacts(
         self,

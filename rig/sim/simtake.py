@@ -1,9 +1,10 @@
 """``rig sim take``: a take written straight from the simulated world, faster than real time, with ground truth.
 
-Scenarios: ``subject`` (the rig's subjects as configured, boards removed) and ``calibration`` (no subjects; an
-AprilGrid carried through the volume). Frames go through each camera's device model (clock, timing, faults,
-trigger) and are written through ``capture``'s writer, exactly like a recorded take; ``gt/`` holds the truth:
-camera intrinsics and poses, and per trigger the subject mesh (PLY), board pose and corners, true times.
+Scenarios: ``subject`` (the rig's subjects as configured, boards removed) and ``calibration`` (no subjects; a
+board carried through the volume, aprilgrid-6x6 unless another target is named). Frames go through each
+camera's device model (clock, timing, faults, trigger) and are written through ``capture``'s writer, exactly
+like a recorded take; ``gt/`` holds the truth: camera intrinsics, poses and injected depth errors
+(``stereo.depth_error``), and per trigger the subject mesh (PLY), board pose and corners, true times.
 """
 
 from __future__ import annotations
@@ -15,11 +16,14 @@ from typing import Any, Literal
 
 import open3d as o3d
 
+from calibration.target_io import load_target
+from calibration.targets import AprilGridTarget, CharucoTarget
 from capture.manifest import CameraStream, StreamIntrinsics, TakeManifest
 from capture.records import FrameRecord
 from capture.writer import TakeWriter
 from rig import __version__
-from rig.config import RigConfig
+from rig.config import TARGETS_DIR, RigConfig
+from rig.errors import ConfigError
 from rig.sim.board import CalibrationBoardConfig, CarriedBoardMotion
 from rig.sim.preview import merged_mesh, truth_dict, write_json_atomic
 from rig.sim.rigsim import SimRig
@@ -27,18 +31,33 @@ from rig.sim.rigsim import SimRig
 log = logging.getLogger(__name__)
 
 Scenario = Literal["subject", "calibration"]
+DEFAULT_TARGET = "aprilgrid-6x6"
 
 
-def scenario_rig(rig: RigConfig, scenario: Scenario) -> RigConfig:
-    """The rig config with its simulated world set up for the scenario."""
+def load_board_target(target: str | Path) -> AprilGridTarget | CharucoTarget:
+    """A target by name (``configs/targets/<name>.yaml``) or file (ours or Kalibr's format)."""
+    path = Path(target)
+    if not path.is_file():
+        path = TARGETS_DIR / f"{target}.yaml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in TARGETS_DIR.glob("*.yaml")))
+        raise ConfigError(
+            f"target '{target}' is neither a target YAML file nor one of configs/targets/: {known}"
+        )
+    return load_target(path)
+
+
+def scenario_rig(rig: RigConfig, scenario: Scenario, target: str | Path = DEFAULT_TARGET) -> RigConfig:
+    """The rig config with its simulated world set up for the scenario (``target``: the carried board's)."""
     if scenario == "subject":
         sim = rig.sim.model_copy(update={"boards": []})
     else:
-        from rig.config import resolve_target_reference
-
-        target = resolve_target_reference("aprilgrid-6x6")
         board = CalibrationBoardConfig.model_validate(
-            {"name": "calibration-board", "target": target, "motion": CarriedBoardMotion(seed=rig.sim.seed)}
+            {
+                "name": "calibration-board",
+                "target": load_board_target(target),
+                "motion": CarriedBoardMotion(seed=rig.sim.seed),
+            }
         )
         sim = rig.sim.model_copy(update={"subjects": [], "boards": [board]})
     return rig.model_copy(update={"sim": sim})
@@ -54,9 +73,13 @@ def write_sim_take(
     base_dir: Path | None = None,
     notes: str = "",
     progress: Callable[[int, int], None] | None = None,
+    target: str | Path = DEFAULT_TARGET,
 ) -> TakeManifest:
-    """Renders ``frames`` triggers of every simulated camera into ``takes_dir/take_id``."""
-    rig = scenario_rig(rig, scenario)
+    """Renders ``frames`` triggers of every simulated camera into ``takes_dir/take_id``.
+
+    ``target`` (calibration scenario): the carried board's target, a configs/targets/ name or a YAML file.
+    """
+    rig = scenario_rig(rig, scenario, target)
     sim = SimRig.from_config(rig, base_dir)
     fps = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
     cams = []

@@ -89,6 +89,9 @@ class SimCameraHead:
                 edge_hole_prob=cfg.stereo.edge_hole_prob,
                 edge_flying_prob=cfg.stereo.edge_flying_prob,
                 random_hole_prob=cfg.stereo.random_hole_prob,
+                depth_scale=cfg.stereo.depth_error.scale,
+                depth_bias_m=cfg.stereo.depth_error.bias_mm / 1000.0,
+                depth_shift_px=cfg.stereo.depth_error.shift_px,
             )
         sensor = ColourSensorModel(exposure_us=cfg.exposure.exposure_us, iso=cfg.exposure.iso)
         T = look_at_T_world_cam(cfg.pose.position_m, cfg.pose.look_at_m, roll_deg=cfg.pose.roll_deg)
@@ -111,6 +114,18 @@ class SimCameraHead:
             "depth": self.depth_camera.to_dict(),
             "T_world_cam": self.T_world_cam.tolist(),
             "stereo_baseline_m": self.baseline_m,
+            "depth_error": self.depth_error_dict(),
+        }
+
+    def depth_error_dict(self) -> dict[str, object]:
+        """The depth calibration error injected into this camera (none: scale 1, bias 0, no shift)."""
+        s = self.depth_sensor
+        if s is None:
+            return {"scale": 1.0, "bias_mm": 0.0, "shift_px": [0, 0]}
+        return {
+            "scale": s.depth_scale,
+            "bias_mm": round(s.depth_bias_m * 1000.0, 6),
+            "shift_px": list(s.depth_shift_px),
         }
 
 

@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from calibration.init import frame_shifts
 from calibration.models import Intrinsics
 from calibration.observations import ObservationSet, from_folder
 from calibration.quality import pose_errors
-from calibration.solve import SolveOptions, solve
+from calibration.solve import CalibrationResult, SolveOptions, solve
 from calibration.target_io import load_target
 from calibration.transforms import invert_T, make_T
 from tests.conftest import REPO, real_data_dir
@@ -54,10 +55,12 @@ def test_extrinsics_agree_with_caliscope_given_its_intrinsics() -> None:
     """With caliscope's intrinsics held (as a device's factory calibration would be), our extrinsics from the same
     frames agree with its published camera poses (after a rigid alignment: its world origin is a board pose)."""
     intr, T_world_cam, _errors = _published()
-    result = solve(
-        _observations(), load_target(TARGET), SolveOptions(fixed_intrinsics=intr, optimise_intrinsics=False)
+    result = solve(  # like caliscope: the sync table's sets taken as simultaneous (no clock offsets)
+        _observations(),
+        load_target(TARGET),
+        SolveOptions(fixed_intrinsics=intr, optimise_intrinsics=False),
     )
-    errs = pose_errors(result.T_world_cam, T_world_cam)
+    errs = _print_comparison("caliscope's intrinsics held, no clock offsets", result)
     rot = [e["rotation_error_deg"] for e in errs.values()]
     trans = [e["translation_error_mm"] for e in errs.values()]
     assert max(rot) < 0.6, errs
@@ -70,6 +73,63 @@ def test_extrinsics_agree_with_caliscope_given_its_intrinsics() -> None:
     for cid, stats in result.reprojection.items():
         assert stats.rms_px < 1.5, (cid, stats)  # caliscope reports 0.33-0.54 px on its own intrinsic session
     assert result.board_distance_mm["all"]["median_abs_mm"] < 1.0
+
+
+@cache
+def _full_solve() -> CalibrationResult:
+    intr, _T, _e = _published()
+    return solve(
+        _observations(),
+        load_target(TARGET),
+        SolveOptions(factory=intr, time_offsets=True, fix_frame_shifts=True),
+    )
+
+
+def _print_comparison(title: str, result: CalibrationResult) -> dict[str, dict[str, float]]:
+    _intr, T_world_cam, errors = _published()
+    errs = pose_errors(result.T_world_cam, T_world_cam)
+    print(f"\n{title}: camera, RMS ours / caliscope's (px), rejected, clock offset (ms), pose vs published")
+    for c in result.camera_ids:
+        s = result.reprojection[c]
+        off = 1000.0 * result.time_offsets_s.get(c, 0.0)
+        print(f"  cam {c}: {s.rms_px:.3f} / {errors[c]:.3f}  rejected {s.n_rejected:3d}  offset {off:6.1f}  "
+              f"rot {errs[c]['rotation_error_deg']:.2f} deg  trans {errs[c]['translation_error_mm']:.1f} mm")  # fmt: skip
+    return errs
+
+
+def test_camera_1_is_one_sync_set_late_in_the_table() -> None:
+    """Board poses of camera 1 agree with the others' far better when its frame of sync set v is put in v - 1."""
+    intr, _T, _e = _published()
+    scores = frame_shifts(_observations(), intr, load_target(TARGET))
+    print("\nrotation disagreement (deg) per camera at shifts -1, 0, +1:", scores)
+    assert min(scores["1"], key=lambda s: scores["1"][s][0]) == -1
+    assert scores["1"][-1][0] * 2.0 < scores["1"][0][0], scores["1"]
+    for c in ("0", "2", "3"):
+        assert min(scores[c], key=lambda s: scores[c][s][0]) == 0, (c, scores[c])
+
+
+def test_full_solve_from_factory_intrinsics_with_clock_offsets() -> None:
+    """Intrinsics optimised from caliscope's as a prior (a device's factory calibration), camera 1 moved to the
+    sync sets it belongs to, each camera's clock offset estimated from the frame times. caliscope's published
+    errors are its single-camera intrinsic-stage RMS (cv2.calibrateCamera, a free board pose per frame, on
+    another recording): the issue's bound (published + 0.1 px) holds for cameras 0 and 1 (docs/calibration.md, Real data)."""
+    result = _full_solve()
+    errs = _print_comparison("full solve", result)
+    _intr, _T, published = _published()
+    rms = {c: s.rms_px for c, s in result.reprojection.items()}
+    print("warnings:", result.warnings)
+    assert len(result.warnings) == 1 and result.warnings[0].startswith("1: its frames are 1 sync set(s) late")
+    for c in ("0", "1"):  # the issue's goal: 0.439 / 0.486 px measured
+        assert rms[c] <= published[c] + 0.1, (c, rms, published)
+    # not met: cameras 2 and 3 (0.603 / 0.488 px measured, 0.137 / 0.059 px above the goal); see the docs
+    assert rms["2"] <= published["2"] + 0.25, rms
+    assert rms["3"] <= published["3"] + 0.2, rms
+    assert max(rms.values()) < 0.65, rms  # 0.74-1.29 px without the frame shift and the clock offsets
+    assert max(e["rotation_error_deg"] for e in errs.values()) < 1.5, errs
+    assert max(e["translation_error_mm"] for e in errs.values()) < 12.0, errs
+    assert result.board_distance_mm["all"]["median_abs_mm"] < 0.3
+    for c in ("2", "3"):  # webcams stamp frames on arrival: tens of ms of latency between them
+        assert 0.01 < result.time_offsets_s[c] < 0.05, result.time_offsets_s
 
 
 def test_sync_table_errors_say_what_to_do(tmp_path: Path) -> None:

@@ -75,4 +75,19 @@ export const api = {
     if (!response.ok) await parse(response);
     return response.blob();
   },
+  /** Any image endpoint of the API as a Blob (the wizard's detection previews); errors as ApiError. */
+  async blob(path) {
+    let response;
+    try {
+      response = await fetch(path, {
+        credentials: "same-origin",
+        cache: "no-store",
+        signal: AbortSignal.timeout(PREVIEW_TIMEOUT_MS),
+      });
+    } catch (e) {
+      throw new ApiError(0, `the daemon does not answer (${e.message})`);
+    }
+    if (!response.ok) await parse(response);
+    return response.blob();
+  },
 };

@@ -2,5 +2,6 @@
 // A new page (the calibration wizard) is a module beside this one, added to this list.
 
 import { rigPage } from "./rig.js";
+import { wizardPage } from "./wizard.js";
 
-export const PAGES = [rigPage];
+export const PAGES = [rigPage, wizardPage];
