@@ -6,7 +6,7 @@ camera's reprojection error under those poses, and the disagreement of its own b
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -38,6 +38,7 @@ class CameraCheck:
     translation_mm: float  # median distance between the board centres of those poses
     threshold_px: float
     drifted: bool
+    exonerated: bool = False  # above its threshold only in views shared with a drifted camera
 
     def to_dict(self) -> dict[str, object]:
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
@@ -77,7 +78,10 @@ def check_calibration(
     IPPE candidate, then a robust 6-DoF refinement; a camera far above the threshold is left out of the fit
     while three or more remain, so one moved camera cannot drag the pose). A camera is drifted when its RMS
     under those poses exceeds ``threshold_px``, or twice its own calibration RMS when ``calibration_rms_px``
-    gives it (at least 0.5 px). With two cameras per view a moved camera cannot be told from its partner.
+    gives it (at least 0.5 px). A ring's views are often shared by two cameras only, and then a moved camera's
+    error shows in its partner too: a flagged camera that also shared views with another camera within the
+    thresholds is cleared (``exonerated``), so the camera named is the one inconsistent with every partner. Two
+    cameras that only ever saw the board together cannot be told apart: both stay named.
     """
     cams = [c for c in T_world_cam if c in intrinsics]
     if len(cams) < 2:
@@ -89,6 +93,7 @@ def check_calibration(
     trans: dict[str, list[float]] = {c: [] for c in cams}
     centre = target.centre_m[None]
     used = 0
+    pair_rms: dict[tuple[str, str], list[tuple[float, float]]] = {}  # (a, b) -> per view (rms_a, rms_b)
     for det in views:
         obs = {c: o for c, o in det.items() if c in thr and len(o) >= min_corners}
         if len(obs) < 2:
@@ -98,10 +103,12 @@ def check_calibration(
         if T_wb is None:
             continue
         used += 1
+        view_rms: dict[str, float] = {}
         for c, o in obs.items():
             T_cb = invert_T(T_world_cam[c]) @ T_wb
             e = intrinsics[c].project(apply_T(T_cb, target.board_points(o.corner_ids))) - o.pixels
             errs[c].append(np.linalg.norm(e, axis=1))
+            view_rms[c] = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
             if cands[c]:  # its own PnP pose (the planar candidate nearer the joint one)
                 angles = [_angle_deg(T[:3, :3].T @ T_cb[:3, :3]) for T in cands[c]]
                 T_own = cands[c][int(np.argmin(angles))]
@@ -109,6 +116,10 @@ def check_calibration(
                 trans[c].append(
                     1000.0 * float(np.linalg.norm(apply_T(T_own, centre) - apply_T(T_cb, centre)))
                 )
+        ids = sorted(view_rms)
+        for i, a in enumerate(ids):
+            for b in ids[i + 1 :]:
+                pair_rms.setdefault((a, b), []).append((view_rms[a], view_rms[b]))
     out: dict[str, CameraCheck] = {}
     for c in cams:
         if not errs[c]:
@@ -120,9 +131,26 @@ def check_calibration(
             float(np.median(rot[c])) if rot[c] else 0.0, float(np.median(trans[c])) if trans[c] else 0.0,
             thr[c], rms > thr[c],
         )  # fmt: skip
-    drifted = [c for c, r in out.items() if r.drifted]
+    flagged = [c for c, r in out.items() if r.drifted]
+    drifted = [c for c in flagged if not _consistent_with_someone(c, pair_rms, thr)]
+    for c in flagged:
+        if c not in drifted:
+            out[c] = replace(out[c], drifted=False, exonerated=True)
     unchecked = [c for c in cams if c not in out]
     return CheckResult(out, drifted, unchecked, used, _verdict(out, drifted, unchecked, used))
+
+
+def _consistent_with_someone(
+    c: str, pair_rms: dict[tuple[str, str], list[tuple[float, float]]], thr: dict[str, float]
+) -> bool:
+    """True when ``c`` shared views with another camera in which both were within their thresholds (median)."""
+    for (a, b), rows in pair_rms.items():
+        if c not in (a, b):
+            continue
+        ra, rb = np.median(np.asarray(rows), axis=0)
+        if ra <= thr[a] and rb <= thr[b]:
+            return True
+    return False
 
 
 def _angle_deg(R: F64) -> float:

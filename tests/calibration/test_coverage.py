@@ -387,3 +387,21 @@ def test_to_json_round_trips() -> None:
     assert isinstance(cams, dict) and len(cams["cam0"]["grid"]) == 6 and len(cams["cam0"]["grid"][0]) == 8
     assert snap["pairs"] == [{"a": "cam0", "b": "cam1", "shared_views": 4, "required": 8, "linked": False}]
     assert snap["enough"] is False and 0.0 < float(snap["fraction"]) < 1.0  # type: ignore[arg-type]
+
+
+def test_check_calibration_names_the_moved_camera_when_views_are_shared_by_pairs_only() -> None:
+    """A ring: each view seen by two neighbours. The moved camera's error shows in its partners too; they are
+    cleared by their other, consistent partner. Two cameras that only saw the board together stay ambiguous."""
+    intr, T_wc, views = _check_views()
+    pairs = [("cam0", "cam1"), ("cam1", "cam2"), ("cam2", "cam3"), ("cam3", "cam0")]
+    ring = [{c: v[c] for c in pairs[i // 2]} for i, v in enumerate(views)]
+    bumped = dict(T_wc)
+    bumped["cam2"] = T_wc["cam2"] @ make_T(rotation_about((0.0, 1.0, 0.0), np.deg2rad(1.0)), np.zeros(3))
+    r = check_calibration(intr, bumped, _target(), ring)
+    print(r.verdict)
+    assert r.drifted == ["cam2"], r.verdict
+    assert r.cameras["cam1"].exonerated and r.cameras["cam3"].exonerated  # above threshold next to cam2 only
+    assert not r.cameras["cam0"].exonerated and not r.cameras["cam0"].drifted
+    assert check_calibration(intr, T_wc, _target(), ring).drifted == []
+    only = [{c: v[c] for c in ("cam2", "cam3")} for v in views]
+    assert check_calibration(intr, bumped, _target(), only).drifted == ["cam2", "cam3"]

@@ -75,26 +75,31 @@ def wait_for(predicate, timeout: float = 120.0, every: float = 0.25):  # type: i
     raise AssertionError(f"condition not met in {timeout} s (last: {last!r})")
 
 
-@pytest.fixture(scope="session", autouse=True)
-def warm_clip_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Renders the test rig's camera clips once, in this process, before any daemon starts: on a fresh machine
-    each camera worker would otherwise build the body model and render its clip at the same time."""
+def warm_clips(config: Path, n_frames: int) -> None:
+    """Renders a rig's camera clips once, in this process, before any daemon starts: on a fresh machine each
+    camera worker would otherwise build the world and render its clip at the same time (and could miss the
+    start timeout on a loaded machine)."""
     os.environ["RIGCAP_CACHE"] = str(REPO / ".cache")
     from rig.backends.sim import load_or_render_clip
     from rig.config import load_rig_config
     from rig.sim.rigsim import SimRig
 
-    rig = load_rig_config(two_camera_config(tmp_path_factory.mktemp("warm")))
+    rig = load_rig_config(config)
     sim: list[SimRig] = []
 
     def make() -> SimRig:
         if not sim:
-            sim.append(SimRig.from_config(rig))
+            sim.append(SimRig.from_config(rig, config.parent))
         return sim[0]
 
     rate = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
     for cam in rig.cameras:
-        load_or_render_clip(rig, make, cam.id, CLIP_FRAMES, rate)
+        load_or_render_clip(rig, make, cam.id, n_frames, rate)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def warm_clip_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    warm_clips(two_camera_config(tmp_path_factory.mktemp("warm")), CLIP_FRAMES)
 
 
 @pytest.fixture

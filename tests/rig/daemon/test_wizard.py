@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tests.rig.daemon.conftest import REPO, RIG_BIN, DaemonProc, stop_daemon, wait_for, wait_ready
+from tests.rig.daemon.conftest import REPO, RIG_BIN, DaemonProc, stop_daemon, wait_for, wait_ready, warm_clips
 
 WIZARD_RIG = REPO / "configs" / "rigs" / "sim-4cam-wizard.yaml"
 FULL_POSES = 80  # operator poses in the 4-camera session's clip
@@ -39,28 +39,8 @@ def _rig_config(tmp: Path, *, cameras: int, point_away: str | None = None) -> Pa
     return path
 
 
-def _warm(config: Path, poses: int) -> None:
-    """Renders the clips in this process first (one world for every camera) so that the workers start at once."""
-    os.environ["RIGCAP_CACHE"] = str(REPO / ".cache")
-    from rig.backends.sim import load_or_render_clip
-    from rig.config import load_rig_config
-    from rig.sim.rigsim import SimRig
-
-    rig = load_rig_config(config)
-    sim: list[SimRig] = []
-
-    def make() -> SimRig:
-        if not sim:
-            sim.append(SimRig.from_config(rig, config.parent))
-        return sim[0]
-
-    rate = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
-    for cam in rig.cameras:
-        load_or_render_clip(rig, make, cam.id, poses, rate)
-
-
 def _start(tmp: Path, config: Path, poses: int) -> DaemonProc:
-    _warm(config, poses)
+    warm_clips(config, poses)
     state = tmp / "state"
     env = {**os.environ, "RIGCAP_CACHE": str(REPO / ".cache")}
     with (tmp / "daemon.out").open("ab") as fh:
@@ -190,6 +170,23 @@ def test_installed_calibrations_are_versioned_restored_and_recorded_in_takes(
         r = c.post("/api/calibration/install", json={"yaml": "cameras: [1, 2", "source": "broken.yaml"})
         assert r.status_code == 409 and "broken.yaml" in r.json()["error"]
         assert c.get("/api/calibration").json()["current"]["id"] == "cal-0001"
+        # with a current calibration: an extrinsics refresh keeps its intrinsics; an intrinsics session takes
+        # exactly one camera
+        s = c.post("/api/calibration/session", json={"mode": "extrinsics"}).json()
+        assert (s["state"], s["coverage"]["mode"], s["base_calibration"]) == (
+            "collecting",
+            "extrinsics",
+            "cal-0001",
+        )
+        assert c.post("/api/calibration/session/cancel").json()["state"] == "cancelled"
+        r = c.post("/api/calibration/session", json={"mode": "intrinsics"})
+        assert r.status_code == 409 and "exactly one" in r.json()["error"]
+        r = c.post("/api/calibration/session", json={"mode": "intrinsics", "cameras": ["cam7"]})
+        assert r.status_code == 404 and "cam7" in r.json()["error"]
+        s = c.post("/api/calibration/session", json={"mode": "intrinsics", "cameras": ["cam1"]}).json()
+        assert (s["state"], s["cameras"], s["coverage"]["mode"]) == ("collecting", ["cam1"], "intrinsics")
+        c.post("/api/calibration/session/cancel").raise_for_status()
+        assert c.get("/api/calibration").json()["current"]["id"] == "cal-0001"  # nothing installed by either
     manifest = Take.open(takes / "with-cal").manifest
     assert manifest.calibration is not None and manifest.calibration["id"] == "cal-0001"
     assert set(manifest.calibration["cameras"]) == {"cam0", "cam1"}

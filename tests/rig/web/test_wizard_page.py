@@ -20,7 +20,7 @@ import pytest
 import yaml
 from PIL import Image
 
-from tests.rig.daemon.conftest import REPO, RIG_BIN, DaemonProc, stop_daemon, wait_ready
+from tests.rig.daemon.conftest import REPO, RIG_BIN, DaemonProc, stop_daemon, wait_ready, warm_clips
 from tests.rig.web.test_page import _chromium, _login, _shot, _until
 
 pytestmark = pytest.mark.browser
@@ -42,24 +42,7 @@ def wizard_config(tmp: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def wizard_clips(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Renders the wizard rig's clips once, in this process, before the daemon starts (its camera workers would
-    otherwise render them at the same time and could miss the start timeout on a loaded machine)."""
-    os.environ["RIGCAP_CACHE"] = str(REPO / ".cache")
-    from rig.backends.sim import load_or_render_clip
-    from rig.config import load_rig_config
-    from rig.sim.rigsim import SimRig
-
-    rig = load_rig_config(wizard_config(tmp_path_factory.mktemp("wizard-warm")))
-    sim: list[SimRig] = []
-
-    def make() -> SimRig:
-        if not sim:
-            sim.append(SimRig.from_config(rig))
-        return sim[0]
-
-    rate = rig.trigger_box.rate_hz if rig.trigger_box else rig.cameras[0].fps
-    for cam in rig.cameras:
-        load_or_render_clip(rig, make, cam.id, CLIP_FRAMES, rate)
+    warm_clips(wizard_config(tmp_path_factory.mktemp("wizard-warm")), CLIP_FRAMES)
 
 
 @pytest.fixture
