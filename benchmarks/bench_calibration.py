@@ -11,12 +11,17 @@ distortion), a 6x6 AprilGrid moved through the volume facing the cameras in turn
   chained from cam0.
 
 Figures: wall time of each solve (same process, same machine), median/max camera rotation (deg) and translation
-(mm) error after the best rigid alignment to the truth, and reprojection RMS (px).
+(mm) error after the best rigid alignment to the truth, and reprojection RMS (px). The issue's case is 8 cameras x
+300 synchronized views (solve target <= 30 s on 2 cores). Detection: images of the 8-camera session's views made
+by warping the printed board (``render_texture``) onto a noisy 1280x800 frame through each view's homography;
+seconds per image serially and with a process pool over the machine's cores, and the corners found vs projected.
 """
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import cv2
@@ -76,10 +81,60 @@ def _summary(errors: dict[str, dict[str, float]]) -> dict[str, float]:
     }
 
 
+TARGET = "configs/targets/aprilgrid-6x6.yaml"
+PPM = 800.0  # texture pixels per metre (near the images' scale: little aliasing in the warp)
+
+
+def _images(session: Any, target: Any, n: int) -> list[tuple[np.ndarray, int]]:
+    """``n`` frames (grey, 1280x800-like) showing the board where the session's observations put it."""
+    tex = target.render_texture(PPM)
+    rng = np.random.default_rng(1)
+    obs = [o for o in session.observations.observations if len(o) >= 24]
+    out = []
+    for o in [obs[i] for i in rng.choice(len(obs), size=min(n, len(obs)), replace=False)]:
+        w, h = session.observations.image_sizes[o.camera_id]
+        src = target.texture_pixels(target.board_points(o.corner_ids), PPM).astype(np.float32)
+        H, _ = cv2.findHomography(src, o.pixels.astype(np.float32))
+        img = np.full((h, w), 110, np.uint8)
+        warped = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
+        mask = cv2.warpPerspective(np.full(tex.shape, 255, np.uint8), H, (w, h), borderValue=0) > 0
+        img[mask] = warped[mask]
+        noisy = np.clip(img.astype(np.float32) + rng.normal(0.0, 3.0, img.shape), 0, 255).astype(np.uint8)
+        out.append((noisy, len(o)))
+    return out
+
+
+def _detect(img: np.ndarray) -> int:
+    from calibration.detect import detect_target
+
+    return len(detect_target(load_target(TARGET), img))
+
+
+def _detection(session: Any, target: Any, n: int = 48) -> dict[str, Any]:
+    imgs = _images(session, target, n)
+    t0 = time.perf_counter()
+    found = [_detect(i) for i, _ in imgs]
+    serial = (time.perf_counter() - t0) / len(imgs)
+    workers = os.cpu_count() or 1
+    with ProcessPoolExecutor(workers) as pool:
+        list(pool.map(_detect, [imgs[0][0]] * workers))  # start-up and imports not timed
+        t0 = time.perf_counter()
+        list(pool.map(_detect, [i for i, _ in imgs], chunksize=4))
+        parallel = (time.perf_counter() - t0) / len(imgs)
+    return {
+        "images": len(imgs),
+        "size": [int(imgs[0][0].shape[1]), int(imgs[0][0].shape[0])],
+        "serial_s_per_image": round(serial, 4),
+        "parallel_s_per_image": round(parallel, 4),
+        "workers": workers,
+        "corners_found_of_projected": [int(sum(found)), int(sum(k for _, k in imgs))],
+    }
+
+
 def run() -> dict[str, Any]:
-    target = load_target("configs/targets/aprilgrid-6x6.yaml")
+    target = load_target(TARGET)
     out: dict[str, Any] = {"noise_px": NOISE_PX, "expected_rms_px": round(NOISE_PX * np.sqrt(2), 4)}
-    for n_cams, n_views in ((4, 360), (8, 240)):
+    for n_cams, n_views in ((4, 360), (8, 300)):
         intr, poses = ring_rig(n_cams, heights_m=(1.3,) if n_cams == 4 else (0.9, 1.7))
         boards = board_trajectory(target, poses, n_views, seed=0)
         session = synthesize(target, intr, poses, boards, noise_px=NOISE_PX, seed=10)
@@ -107,4 +162,6 @@ def run() -> dict[str, Any]:
             },
             "time_ratio_rigcap_over_baseline": round(t_rigcap / t_chain, 2),
         }
+        if n_cams == 8:
+            out["detection"] = _detection(session, target)
     return out

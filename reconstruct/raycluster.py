@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -64,7 +65,12 @@ def _cluster_pids(marker: str) -> list[int]:
 
 
 class LocalRayCluster:
-    """``with LocalRayCluster(num_cpus=2) as address: ...`` runs a head node on 127.0.0.1."""
+    """``with LocalRayCluster(num_cpus=2) as address: ...`` runs a head node on 127.0.0.1.
+
+    Ray's token authentication (on by default for ``ray start --head`` since Ray 2.5x) gets a fresh token in the
+    cluster's temp dir; ``start()`` also puts ``RAY_AUTH_MODE``/``RAY_AUTH_TOKEN_PATH`` into this process's
+    environment (``stop()`` takes them out) so that jobs started from here can connect.
+    """
 
     def __init__(self, num_cpus: int = 2, temp_dir: Path | None = None) -> None:
         self.num_cpus = num_cpus
@@ -97,6 +103,12 @@ class LocalRayCluster:
             str(self.temp_dir),
             "--disable-usage-stats",
         ]
+        token = self.temp_dir / "auth_token"
+        token.write_text(secrets.token_hex(32))
+        token.chmod(0o600)
+        self.auth_env = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token)}
+        self._saved_env = {k: os.environ.get(k) for k in self.auth_env}
+        os.environ.update(self.auth_env)
         env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
         if proc.returncode != 0:
@@ -118,6 +130,11 @@ class LocalRayCluster:
             if _alive(pid):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
+        for k, v in getattr(self, "_saved_env", {}).items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         if self._own_temp:
             shutil.rmtree(self.temp_dir, ignore_errors=True)
 

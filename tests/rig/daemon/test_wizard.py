@@ -120,6 +120,25 @@ def test_wizard_calibrates_four_cameras_to_the_truth_and_the_check_finds_a_bumpe
     chk = _cli_json(rig4, "calibrate", "check", "--rate", "5", ok=(4,))
     print("check after the bump:", chk["check"]["verdict"])
     assert chk["check"]["drifted"] == ["cam2"], chk["check"]
+
+    # the quick extrinsics refresh after the bump: intrinsics kept, poses solved again, back to the truth
+    r = _cli_json(
+        rig4, "calibrate", "wizard", "--mode", "extrinsics", "--accept", "--rate", "5", "--timeout", "300"
+    )
+    print(
+        "extrinsics refresh:",
+        r["coverage"]["counts"],
+        json.dumps({k: v for k, v in r["result"]["ground_truth"].items() if k != "cameras"}),
+    )
+    assert (r["state"], r["installed"], r["base_calibration"]) == ("accepted", "cal-0003", "cal-0002"), r[
+        "message"
+    ]
+    assert r["result"]["ground_truth"]["max_rotation_error_deg"] <= 0.1, r["result"]["ground_truth"]
+    refreshed = yaml.safe_load(Path(_cli_json(rig4, "calibrate", "list")["current"]["path"]).read_text())
+    first = yaml.safe_load(Path(listing["current"]["path"]).read_text())
+    assert refreshed["cameras"]["cam2"]["K"] == first["cameras"]["cam2"]["K"]  # the intrinsics were kept
+    chk = _cli_json(rig4, "calibrate", "check", "--rate", "5")
+    assert chk["check"]["drifted"] == [], chk["check"]
     assert _cli_json(rig4, "calibrate", "restore", "cal-0001")["current"]["id"] == "cal-0001"
 
 
