@@ -36,7 +36,8 @@ log = logging.getLogger(__name__)
 Mode = Literal["full", "intrinsics", "extrinsics", "check"]
 DETECT_TIMEOUT_S = 2.0
 STALE_S = 3.0  # a camera without frames this long gets an instruction of its own
-CHECK_VIEWS = 8  # views seen by >= 2 cameras before a check gives its verdict
+CHECK_VIEWS = 8  # views seen by >= 2 cameras before a check gives its verdict (every camera in two of them)
+CHECK_MAX_VIEWS = 40  # ... or this many, naming the cameras never checked
 
 
 @dataclass
@@ -191,7 +192,10 @@ class CalibrationSession:
         if self.mode == "check":
             if sum(1 for o in dets.values() if len(o) >= 4) >= 2:
                 self.check_views.append(dets)
-                if len(self.check_views) >= CHECK_VIEWS and self.check_result is None:
+                seen = {c: sum(1 for v in self.check_views if c in v) for c in self.camera_ids}
+                every_camera = all(n >= 2 for n in seen.values())  # else keep looking, up to CHECK_MAX_VIEWS
+                n = len(self.check_views)
+                if self.check_result is None and n >= CHECK_VIEWS and (every_camera or n >= CHECK_MAX_VIEWS):
                     self._run_check()
             return
         if self.state != "collecting":  # a late reply after Solve: the solve has its views already
