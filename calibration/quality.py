@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -191,4 +192,26 @@ def intrinsics_errors(est: Intrinsics, gt: Intrinsics) -> dict[str, float]:
         "cx_error_px": est.cx - gt.cx,
         "cy_error_px": est.cy - gt.cy,
         "max_pixel_error_px": float(disp.max()),
+    }
+
+
+def ground_truth_errors(result: Any, gt: dict[str, Any]) -> dict[str, Any]:
+    """A solve's errors against ground truth ``{"T_world_cam": {...}, "intrinsics": {...}}`` (simulated input):
+    per camera pose (after the best rigid alignment) and intrinsics errors, medians and maxima."""
+    pose = pose_errors(result.T_world_cam, gt["T_world_cam"])
+    cams = {}
+    for cid, p in pose.items():
+        entry: dict[str, Any] = dict(p)
+        if cid in gt["intrinsics"] and result.intrinsics[cid].model != "fisheye":
+            entry.update(intrinsics_errors(result.intrinsics[cid], gt["intrinsics"][cid]))
+        cams[cid] = entry
+    rot = [c["rotation_error_deg"] for c in cams.values()]
+    tra = [c["translation_error_mm"] for c in cams.values()]
+    return {
+        "alignment": "best rigid alignment of the rig to the truth (refitted without cameras over 3x the median error)",
+        "cameras": cams,
+        "median_rotation_error_deg": float(np.median(rot)),
+        "median_translation_error_mm": float(np.median(tra)),
+        "max_rotation_error_deg": float(np.max(rot)),
+        "max_translation_error_mm": float(np.max(tra)),
     }

@@ -99,28 +99,6 @@ class TakeInput:
         return out
 
 
-def _gt_errors(result: Any, gt: dict[str, Any]) -> dict[str, Any]:
-    from calibration.quality import intrinsics_errors, pose_errors
-
-    pose = pose_errors(result.T_world_cam, gt["T_world_cam"])
-    cams = {}
-    for cid, p in pose.items():
-        entry: dict[str, Any] = dict(p)
-        if cid in gt["intrinsics"] and result.intrinsics[cid].model != "fisheye":
-            entry.update(intrinsics_errors(result.intrinsics[cid], gt["intrinsics"][cid]))
-        cams[cid] = entry
-    rot = [c["rotation_error_deg"] for c in cams.values()]
-    tra = [c["translation_error_mm"] for c in cams.values()]
-    return {
-        "alignment": "best rigid alignment of the rig to the truth (refitted without cameras over 3x the median error)",
-        "cameras": cams,
-        "median_rotation_error_deg": float(np.median(rot)),
-        "median_translation_error_mm": float(np.median(tra)),
-        "max_rotation_error_deg": float(np.max(rot)),
-        "max_translation_error_mm": float(np.max(tra)),
-    }
-
-
 def _depth_checks(result: Any, inp: TakeInput) -> dict[str, dict[str, Any]]:
     from calibration.depthcheck import DepthView, depth_check
     from calibration.errors import CalibrationError
@@ -278,6 +256,7 @@ def register(app: typer.Typer) -> None:
         from calibration.errors import CalibrationError
         from calibration.models import check_model
         from calibration.observations import from_folder
+        from calibration.quality import ground_truth_errors
         from calibration.solve import SolveOptions, solve
         from calibration.worldframe import WorldFrameSpec
 
@@ -302,7 +281,7 @@ def register(app: typer.Typer) -> None:
         )  # fmt: skip
         result = solve(obs, tgt, opts)
         gt = inp.ground_truth() if inp is not None else None
-        gt_errors = _gt_errors(result, gt) if gt else None
+        gt_errors = ground_truth_errors(result, gt) if gt else None
         depth = _depth_checks(result, inp) if (inp is not None and depth_check) else {}
         cal = from_result(
             result,

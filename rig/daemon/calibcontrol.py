@@ -135,10 +135,7 @@ class CalibrationControl:
     def resume(self) -> dict[str, Any]:
         """Keep collecting after a solve (the operator wants more views)."""
         s = self.require()
-        with s._lock:
-            if s.state not in ("solved", "failed"):
-                raise RigError(f"the session is {s.state}: nothing to resume")
-            s.state, s.message = "collecting", "collecting more views"
+        s.resume()
         return s.snapshot(self._camera_status())
 
     def cancel(self) -> dict[str, Any]:

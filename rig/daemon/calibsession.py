@@ -231,8 +231,8 @@ class CalibrationSession:
         return SolveOptions(factory=self.store.intrinsics())
 
     def _solve(self) -> None:
+        from calibration.quality import ground_truth_errors
         from calibration.solve import solve
-        from rig.cli_calibrate import _gt_errors
 
         t0 = time.monotonic()
         try:
@@ -240,7 +240,7 @@ class CalibrationSession:
                 obs = self.coverage.observations()
             result = solve(obs, self.target, self._options())
             truth = self._truth_fn() if self._truth_fn is not None else None
-            gt = _gt_errors(result, truth) if truth else None
+            gt = ground_truth_errors(result, truth) if truth else None
             cal = from_result(
                 result,
                 provenance={"input": f"daemon calibration session {self.session_id} ({self.mode})"},
@@ -307,6 +307,13 @@ class CalibrationSession:
         quality = dict(base.quality)
         quality["warnings"] = warnings
         return base.model_copy(update={"cameras": cams, "quality": quality, "created": cal.created})
+
+    def resume(self) -> None:
+        """Keep collecting after a solve (the operator wants more views)."""
+        with self._lock:
+            if self.state not in ("solved", "failed"):
+                raise RigError(f"the session is {self.state}: nothing to resume")
+            self.state, self.message = "collecting", "collecting more views"
 
     def cancel(self) -> None:
         with self._lock:

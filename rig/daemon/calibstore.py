@@ -10,9 +10,7 @@ are kept per camera in ``calibrations/intrinsics/<camera>.yaml``: later full ses
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -20,18 +18,10 @@ from typing import Any
 
 from calibration.calibfile import CalibrationFile, load_calibration, save_calibration
 from calibration.models import Intrinsics
+from rig.daemon.statedir import write_atomic
 from rig.errors import RigError
 
 _NAME = re.compile(r"^cal-(\d{4,})\.yaml$")
-
-
-def _write_json(path: Path, data: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(data, fh, indent=2)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def summary(cal: CalibrationFile) -> dict[str, Any]:
@@ -147,7 +137,7 @@ class CalibrationStore:
         now = time.time()
         state["current"] = {"id": cal_id, "installed_wall": now, "how": how}
         state.setdefault("history", []).append({"id": cal_id, "wall": now, "how": how})
-        _write_json(self.root / "current.json", state)
+        write_atomic(self.root / "current.json", json.dumps(state, indent=2))
 
     # -- per-camera intrinsics --------------------------------------------------------------------------
     def save_intrinsics(self, camera_id: str, cal: CalibrationFile) -> Path:

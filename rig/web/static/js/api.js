@@ -61,19 +61,8 @@ export const api = {
   get: (path) => send("GET", path),
   post: (path, body) => send("POST", path, body),
   /** The latest colour frame of one camera as a Blob (the daemon serves at most 5 per second per camera). */
-  async preview(cameraId) {
-    let response;
-    try {
-      response = await fetch(`/api/cameras/${encodeURIComponent(cameraId)}/preview.jpg`, {
-        credentials: "same-origin",
-        cache: "no-store",
-        signal: AbortSignal.timeout(PREVIEW_TIMEOUT_MS),
-      });
-    } catch (e) {
-      throw new ApiError(0, `the daemon does not answer (${e.message})`);
-    }
-    if (!response.ok) await parse(response);
-    return response.blob();
+  preview(cameraId) {
+    return api.blob(`/api/cameras/${encodeURIComponent(cameraId)}/preview.jpg`);
   },
   /** Any image endpoint of the API as a Blob (the wizard's detection previews); errors as ApiError. */
   async blob(path) {
