@@ -143,6 +143,12 @@ def demo(
     out: Annotated[Path, typer.Option(help="output folder")] = Path("out/demo"),
     frames: Annotated[int, typer.Option(min=1, max=1000, help="frames of the stage to render")] = 2,
     stream_seconds: Annotated[float, typer.Option(min=1, max=3600, help="how long to stream")] = 5.0,
+    take_frames: Annotated[
+        int, typer.Option(min=1, max=1000, help="sync sets of the simulated subject take to reconstruct")
+    ] = 6,
+    calib_frames: Annotated[
+        int, typer.Option(min=8, max=2000, help="sync sets of the simulated calibration take")
+    ] = 40,
     as_json: JsonOpt = False,
 ) -> None:
     """The main job on a simulated rig: render the stage, run the daemon, stream hardware-synced, report."""
@@ -151,7 +157,14 @@ def demo(
 
     rig = load_rig_config(config)
     report = run_demo(
-        rig, config, out, frames, stream_seconds, progress=lambda m: err_console.print(f"[dim]demo:[/] {m}")
+        rig,
+        config,
+        out,
+        frames,
+        stream_seconds,
+        take_frames=take_frames,
+        calib_frames=calib_frames,
+        progress=lambda m: err_console.print(f"[dim]demo:[/] {m}"),
     )
     if as_json:
         print(json.dumps(report, indent=2))
@@ -597,12 +610,13 @@ def main() -> None:
 
 def _register_command_groups() -> None:
     """Command groups that live in their own modules (each adds its commands to ``app`` or a sub-app)."""
-    from rig import cli_calibrate, cli_io, cli_reconstruct, cli_web
+    from rig import cli_calibrate, cli_io, cli_pifu, cli_reconstruct, cli_web
 
     cli_io.register(takes_app)
     cli_calibrate.register(app)
     cli_reconstruct.register(app)
     cli_web.register(app)
+    app.add_typer(cli_pifu.pifu_app, name="pifu")
 
 
 _register_command_groups()

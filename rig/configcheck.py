@@ -9,7 +9,7 @@ from rig.errors import ConfigError
 
 
 def check_config_file(path: str | Path) -> str:
-    """Loads and validates one YAML config; returns its kind ('rig', 'target', 'reconstruct-preset'); raises ConfigError."""
+    """Loads and validates one YAML config; returns its kind ('rig', 'target', 'reconstruct-preset', 'pifu-training', 'pifu-data'); raises ConfigError."""
     p = Path(path)
     data = read_yaml(p)
     if not isinstance(data, dict):
@@ -37,8 +37,22 @@ def check_config_file(path: str | Path) -> str:
         except ReconstructError as e:
             raise ConfigError(str(e)) from e
         return "reconstruct-preset"
+    if data.get("kind") == "pifu-training":
+        from reconstruct.errors import ReconstructError
+        from reconstruct.pifu.train import load_train_config
+
+        try:
+            load_train_config(p)
+        except ReconstructError as e:
+            raise ConfigError(str(e)) from e
+        return "pifu-training"
+    if data.get("kind") == "pifu-data":
+        from rig.pifu_data import load_data_config
+
+        load_data_config(p)
+        return "pifu-data"
     raise ConfigError(
         f"{p}: not a known config (a rig has 'cameras', a target has 'kind: aprilgrid|charuco', a "
-        "reconstruction preset has 'kind: reconstruct-preset'); "
+        "reconstruction preset has 'kind: reconstruct-preset', a PIFu training config 'kind: pifu-training', a PIFu data set 'kind: pifu-data'); "
         "see configs/ for examples"
     )

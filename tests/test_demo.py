@@ -14,7 +14,8 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     rig = Path(sys.executable).parent / "rig"
     out = tmp_path / "demo"
     proc = subprocess.run(
-        [str(rig), "demo", "--out", str(out), "--frames", "1", "--stream-seconds", "2", "--json"],
+        [str(rig), "demo", "--out", str(out), "--frames", "1", "--stream-seconds", "2",
+         "--take-frames", "2", "--calib-frames", "16", "--json"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -34,9 +35,9 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     assert rec["sync_sets"] == 90 and rec["sync_spread_max_us"] < 1000
     take = report["stages"]["sim_take"]
     assert take["verified"], take["problems"]
-    assert take["sync_sets"] == 6 and set(take["frames"]) == {"cam0", "cam1", "cam2", "cam3"}
+    assert take["sync_sets"] == 2 and set(take["frames"]) == {"cam0", "cam1", "cam2", "cam3"}
     rec3d = report["stages"]["reconstruct"]
-    assert rec3d["status"] == "complete" and rec3d["frames"] == 6
+    assert rec3d["status"] == "complete" and rec3d["frames"] == 2
     assert rec3d["chamfer_cm"] < 1.0 and rec3d["fscore@1cm"] > 0.8  # TSDF fusion against the true surface
     cal = report["stages"]["calibrate"]
     assert Path(cal["calibration"]).is_file() and Path(cal["report"]).is_file()

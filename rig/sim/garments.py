@@ -125,7 +125,8 @@ class GarmentsConfig(_Frozen):
 def smoothstep(edge0: float | F64, edge1: float | F64, x: F64) -> F64:
     """Vectorised C1 step: 0 below edge0, 1 above edge1."""
     u = np.clip((x - edge0) / (np.asarray(edge1) - edge0), 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
+    out: F64 = u * u * (3.0 - 2.0 * u)
+    return out
 
 
 def _group(body: AnnyBody, weights: F64, prefixes: tuple[str, ...], side: str = "") -> F64:

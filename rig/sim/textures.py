@@ -115,7 +115,8 @@ class Weave:
     def factor(self, p: F64) -> F64:
         k = 2.0 * np.pi / self.pitch_m
         warp = np.sin(k * (p[:, 0] + p[:, 1])) * np.sin(k * p[:, 2])
-        return 1.0 + self.contrast * warp
+        out: F64 = 1.0 + self.contrast * warp
+        return out
 
 
 @dataclass(frozen=True, slots=True)
