@@ -29,7 +29,7 @@ U16 = npt.NDArray[np.uint16]
 
 DEFAULT_SIZE = 256
 CROP_PAD = 0.12  # the square crop is this much larger than the subject's bounding box, per side
-MIN_COMPONENT_SHARE = 0.02  # foreground blobs smaller than this share of the largest are noise (floor speckle)
+MIN_COMPONENT_SHARE = 0.02  # blobs under this share of the largest are noise (floor speckle)
 
 
 @dataclass(frozen=True, slots=True)
