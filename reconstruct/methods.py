@@ -48,13 +48,26 @@ class Method(Protocol):
 @dataclass(frozen=True, slots=True)
 class MethodInfo:
     name: str
-    module: str  # imported on first use; exposes METHOD
+    module: str  # imported on first use; exposes the method as ``attr``
     description: str
+    attr: str = "METHOD"
 
 
 METHODS: dict[str, MethodInfo] = {
     "tsdf": MethodInfo(
         "tsdf", "reconstruct.tsdf_method", "per-frame multi-view TSDF fusion (Open3D VoxelBlockGrid)"
+    ),
+    "pifu": MethodInfo(
+        "pifu",
+        "reconstruct.pifu_method",
+        "multi-view PIFu on the colour images (pixel-aligned implicit function)",
+        "PIFU",
+    ),
+    "pifu-rgbd": MethodInfo(
+        "pifu-rgbd",
+        "reconstruct.pifu_method",
+        "multi-view PIFu with depth (depth channel + truncated projective SDF feature, Function4D)",
+        "PIFU_RGBD",
     ),
 }
 
@@ -74,7 +87,7 @@ def get_method(name: str) -> Method:
         raise JobError(
             f"method {name!r} is not installed ({e}): reinstall rigcap with its dependencies"
         ) from e
-    method: Method = module.METHOD
+    method: Method = getattr(module, info.attr)
     return method
 
 
