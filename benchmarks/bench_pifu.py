@@ -257,8 +257,12 @@ def run(
             result[label] = _figures(run_job(spec), method)
         if oracle:
             p = {**(params or {})}
-            voxel = float(p.get("voxel_m", 0.005))
-            orc = oracle_figures(take, background, voxel, float(p.get("coarse_voxel_m", 0.04)))
+            from reconstruct.pifu_method import PifuParams
+
+            defaults = PifuParams()
+            voxel = float(p.get("voxel_m", defaults.voxel_m))
+            coarse = float(p.get("coarse_voxel_m", defaults.coarse_voxel_m))
+            orc = oracle_figures(take, background, voxel, coarse)
             result["oracle (true occupancy)"] = orc
             pts = orc.get("coarse_to_fine_hull", {}).get("points_evaluated")
             for label in ("pifu", "pifu-rgbd"):

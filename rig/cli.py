@@ -208,13 +208,17 @@ def demo(
             f"{cal['median_translation_error_mm']} mm vs truth; reprojection RMS <= {cal['rms_px_max']} px "
             f"-> {cal['calibration']}",
         )
-    rec3d = report["stages"]["reconstruct"]
-    table.add_row(
-        "reconstruction (TSDF)",
-        f"{rec3d['frames']} frames in {rec3d['seconds']} s ({rec3d['calibration']} calibration): "
-        f"Chamfer {rec3d['chamfer_cm']} cm (accuracy {rec3d['accuracy_cm']}, completeness "
-        f"{rec3d['completeness_cm']}), F@1cm {rec3d['fscore@1cm']} -> {rec3d['job']}",
-    )
+    from rig.demo import METHOD_NAMES
+
+    for key, rec3d in report["stages"].items():
+        if not key.startswith("reconstruct"):
+            continue
+        table.add_row(
+            f"reconstruction: {METHOD_NAMES[rec3d['method']]}",
+            f"{rec3d['frames']} frames in {rec3d['seconds']} s ({rec3d['calibration']} calibration): "
+            f"Chamfer {rec3d['chamfer_cm']} cm (accuracy {rec3d['accuracy_cm']}, completeness "
+            f"{rec3d['completeness_cm']}), F@1cm {rec3d['fscore@1cm']} -> {rec3d['job']}",
+        )
     if report.get("not_yet"):
         table.add_row(" / ".join(report["not_yet"]), "not in the demo yet")
     console.print(table)

@@ -131,6 +131,10 @@ def run_demo(
     report["stages"]["reconstruct"] = _reconstruct(
         out / "takes" / "demo-subject", out / "reconstruct", calib, progress
     )
+    for method in PIFU_METHODS:  # the shipped models, on the same frames
+        report["stages"][f"reconstruct_{method}"] = _reconstruct(
+            out / "takes" / "demo-subject", out / f"reconstruct-{method}", calib, progress, method
+        )
     report["not_yet"] = [x for x in ("calibrate",) if x not in report["stages"]]
     if "calibrate" in report["stages"]:
         report["notes"] = [
@@ -174,16 +178,27 @@ def _record(
     }
 
 
-def _reconstruct(take: Path, job_dir: Path, calib: str, progress: Callable[[str], None]) -> dict[str, Any]:
-    """TSDF fusion of every sync set of ``take`` through the job machinery, with metrics against its truth."""
+PIFU_METHODS = ("pifu", "pifu-rgbd")
+METHOD_NAMES = {
+    "tsdf": "TSDF fusion",
+    "pifu": "PIFu (RGB, shipped model)",
+    "pifu-rgbd": "PIFu-RGBD (shipped model)",
+}
+
+
+def _reconstruct(
+    take: Path, job_dir: Path, calib: str, progress: Callable[[str], None], method: str = "tsdf"
+) -> dict[str, Any]:
+    """``method`` on every sync set of ``take`` through the job machinery, with metrics against its truth."""
     from reconstruct.jobs import run_job
     from reconstruct.jobspec import JobSpec
 
     progress(
-        f"reconstructing {take.name} (TSDF fusion, calibration: {calib}) and measuring it against the truth"
+        f"reconstructing {take.name} ({METHOD_NAMES[method]}, calibration: {calib}) and measuring it against "
+        "the truth"
     )
     t0 = time.perf_counter()
-    manifest = run_job(JobSpec(take=take, out=job_dir, method="tsdf", calib=calib, evaluate=True))
+    manifest = run_job(JobSpec(take=take, out=job_dir, method=method, calib=calib, evaluate=True))
     summary = (manifest.evaluation or {}).get("summary", {})
 
     def mean(key: str) -> float | None:
@@ -192,6 +207,7 @@ def _reconstruct(take: Path, job_dir: Path, calib: str, progress: Callable[[str]
 
     return {
         "job": str(job_dir),
+        "method": method,
         "calibration": calib,
         "status": manifest.status,
         "frames": len(manifest.frames),

@@ -39,6 +39,9 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     rec3d = report["stages"]["reconstruct"]
     assert rec3d["status"] == "complete" and rec3d["frames"] == 2
     assert rec3d["chamfer_cm"] < 1.0 and rec3d["fscore@1cm"] > 0.8  # TSDF fusion against the true surface
+    rgb, rgbd = report["stages"]["reconstruct_pifu"], report["stages"]["reconstruct_pifu-rgbd"]
+    assert rgb["status"] == rgbd["status"] == "complete" and rgb["frames"] == rgbd["frames"] == 2
+    assert rgb["chamfer_cm"] < 1.5 and rgbd["chamfer_cm"] < 0.8  # the shipped models on the demo's subject
     cal = report["stages"]["calibrate"]
     assert Path(cal["calibration"]).is_file() and Path(cal["report"]).is_file()
     assert cal["median_rotation_error_deg"] < 0.2 and cal["median_translation_error_mm"] < 5.0, cal

@@ -84,3 +84,27 @@ def test_unreachable_cluster_is_a_clear_error(sim_takes: SimTakes, tmp_path: Pat
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2, proc.stderr
     assert "Ray cluster" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_pifu_job_on_ray_matches_the_local_executor(
+    ray_address: str, sim_takes: SimTakes, tmp_path: Path
+) -> None:
+    """The shipped PIFu-RGBD model runs in Ray workers (the model is read from the path in the job context)."""
+    from reconstruct.jobs import JobSpec, run_job
+
+    common = {
+        "take": sim_takes.subject,
+        "method": "pifu-rgbd",
+        "frames": "0:1",
+        "calib": "gt",
+        "background": sim_takes.empty,
+        "params": {"voxel_m": 0.02, "coarse_voxel_m": 0.08, "colour": True},
+    }
+    local = run_job(JobSpec(out=tmp_path / "local", workers=1, **common))  # type: ignore[arg-type]
+    ray = run_job(JobSpec(out=tmp_path / "ray", executor="ray", ray_address=ray_address, **common))  # type: ignore[arg-type]
+    assert local.status == ray.status == "complete"
+    a, b = local.frames["0"], ray.frames["0"]
+    assert b.worker and not b.worker.endswith(f":{os.getpid()}")
+    assert (tmp_path / "ray" / b.outputs["mesh"]).read_bytes() == (
+        tmp_path / "local" / a.outputs["mesh"]
+    ).read_bytes()
