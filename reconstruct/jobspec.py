@@ -84,6 +84,12 @@ class JobPreset(_Frozen):
     mesh_format: MeshFormat = Field("ply", description="mesh file format")
 
 
+OTHER_KINDS = {
+    "pifu-training": "a PIFu training config (rig pifu train --config FILE)",
+    "pifu-data": "a PIFu dataset config (rig pifu data --config FILE)",
+}
+
+
 def load_yaml_model(model: type[BaseModel], path: Path) -> Any:
     import yaml
 
@@ -93,6 +99,9 @@ def load_yaml_model(model: type[BaseModel], path: Path) -> Any:
         raise JobError(f"cannot read {path}: {e}") from e
     except yaml.YAMLError as e:
         raise JobError(f"{path} is not valid YAML: {e}") from e
+    kind = data.get("kind") if isinstance(data, dict) else None
+    if kind in OTHER_KINDS:
+        raise JobError(f"{path} is {OTHER_KINDS[kind]}, not a reconstruction preset or job spec")
     try:
         return model.model_validate(data)
     except ValidationError as e:

@@ -104,5 +104,14 @@ def validate_params(method: Method, params: dict[str, Any]) -> dict[str, Any]:
     return dumped
 
 
+def sync_set_of(take: Any, trigger_index: int) -> dict[str, Any]:
+    """The sync set of ``trigger_index`` in a :class:`capture.reader.Take`, or a JobError naming the take."""
+    try:
+        sync_set: dict[str, Any] = take.sync_set(trigger_index)
+    except KeyError as e:
+        raise JobError(f"trigger index {trigger_index} is not in take {take.manifest.take_id}") from e
+    return sync_set
+
+
 def relative_output(job_dir: Path, path: Path) -> str:
     return path.relative_to(job_dir).as_posix()

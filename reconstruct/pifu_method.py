@@ -22,9 +22,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from capture.reader import Take
 from reconstruct.background import BackgroundModel
 from reconstruct.cameras import load_cameras
-from reconstruct.errors import JobError, ReconstructError
+from reconstruct.errors import ReconstructError
 from reconstruct.meshdata import write_mesh
-from reconstruct.methods import FrameOutput
+from reconstruct.methods import FrameOutput, sync_set_of
 from reconstruct.pifu.checkpoint import CheckpointError, load_checkpoint
 from reconstruct.pifu.infer import DEFAULT_REFINE_BAND, extract_surface, hull_bounds, image_rect_in_crop
 from reconstruct.pifu.model import Variant
@@ -138,12 +138,7 @@ class _Runner:
         p = self.params
         out_dir = Path(self.job.out)
         t0 = time.perf_counter()
-        try:
-            sync_set = self.take.sync_set(trigger_index)
-        except KeyError as e:
-            raise JobError(
-                f"trigger index {trigger_index} is not in take {self.take.manifest.take_id}"
-            ) from e
+        sync_set = sync_set_of(self.take, trigger_index)
         t1 = time.perf_counter()
         views = self.builder.build(sync_set)
         t_views = time.perf_counter()

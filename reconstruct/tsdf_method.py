@@ -9,10 +9,9 @@ from typing import Any
 from capture.reader import Take
 from reconstruct.background import BackgroundModel, build_background
 from reconstruct.cameras import load_cameras
-from reconstruct.errors import JobError
 from reconstruct.fusion import TSDFFusion, TSDFParams
 from reconstruct.meshdata import write_mesh, write_points
-from reconstruct.methods import FrameOutput
+from reconstruct.methods import FrameOutput, sync_set_of
 from reconstruct.volume import volume_from_rig_config
 
 BACKGROUND_FILE = "background.npz"
@@ -33,12 +32,7 @@ class _Runner:
     def run(self, trigger_index: int) -> FrameOutput:
         out_dir = Path(self.job.out)
         t0 = time.perf_counter()
-        try:
-            sync_set = self.take.sync_set(trigger_index)
-        except KeyError as e:
-            raise JobError(
-                f"trigger index {trigger_index} is not in take {self.take.manifest.take_id}"
-            ) from e
+        sync_set = sync_set_of(self.take, trigger_index)
         t1 = time.perf_counter()
         result = self.fusion.fuse(sync_set)
         t2 = time.perf_counter()

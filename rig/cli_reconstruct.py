@@ -50,7 +50,9 @@ def resolve_preset(name: str) -> Path:
     for cand in (Path(name), PRESETS_DIR / name, PRESETS_DIR / f"{name}.yaml"):
         if cand.is_file():
             return cand
-    known = ", ".join(sorted(p.stem for p in PRESETS_DIR.glob("*.yaml")))
+    known = ", ".join(
+        sorted(p.stem for p in PRESETS_DIR.glob("*.yaml") if "kind: reconstruct-preset" in p.read_text())
+    )
     raise RigError(f"preset {name!r} is neither a YAML file nor one of configs/reconstruct/: {known}")
 
 

@@ -143,13 +143,20 @@ def test_canonical_order_ignores_vertex_and_triangle_order() -> None:
     np.testing.assert_array_equal(a.triangles, b.triangles)
 
 
-PRESETS = sorted((Path(__file__).resolve().parents[2] / "configs" / "reconstruct").glob("*.yaml"))
+CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs" / "reconstruct").glob("*.yaml"))
+PRESETS = [p for p in CONFIGS if not p.stem.startswith("pifu-")]
 
 
 @pytest.mark.parametrize("path", PRESETS, ids=[p.stem for p in PRESETS])
 def test_every_preset_validates(path: Path) -> None:
     preset = load_preset(path)
     assert preset.method == "tsdf" and preset.description
+
+
+@pytest.mark.parametrize("name", ["pifu-data", "pifu-rgbd"])
+def test_a_pifu_config_is_not_taken_for_a_preset(name: str) -> None:
+    with pytest.raises(JobError, match=r"is a PIFu (dataset|training) config .*not a reconstruction preset"):
+        load_preset(CONFIGS[0].parent / f"{name}.yaml")
 
 
 def test_a_bad_preset_names_file_and_field(tmp_path: Path) -> None:

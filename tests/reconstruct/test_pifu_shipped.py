@@ -1,9 +1,11 @@
 """The shipped PIFu models on a subject they never saw, against TSDF fusion on the same frames.
 
 The simulated take here (tests/reconstruct/conftest.py: the sim-4cam rig's performer in trousers, seed 7,
-default depth noise, two frames) is not in the training data (``rig pifu data`` draws its subjects from the
-data config's seed). Goals (issue 8): RGB PIFu Chamfer <= 1.0 cm; RGB-D PIFu Chamfer <= 0.5 cm and a
-truth-to-reconstruction distance lower than fusion's (it must fill what the cameras miss).
+standing and turning, default depth noise, two frames) is not in the training data (``rig pifu data`` draws its
+subjects from the data config's seed). Goals (issue 8): RGB PIFu Chamfer <= 1.0 cm; RGB-D PIFu Chamfer <= 0.5 cm
+and a truth-to-reconstruction distance lower than fusion's (it must fill what the cameras miss). This subject
+is an easy one: on the dataset's held-out subjects in varied poses (benchmarks/bench_pifu_heldout.py) the RGB
+model does not meet its goal (docs/pifu.md).
 """
 
 from __future__ import annotations
