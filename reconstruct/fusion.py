@@ -157,6 +157,10 @@ class TSDFFusion:
     def camera_ids(self) -> list[str]:
         return list(self._cams)
 
+    def undistorter(self, camera_id: str) -> DepthUndistorter:
+        """The camera's undistortion onto its pinhole canvas (``K``, ``width``, ``height``, ``colour``)."""
+        return self._cams[camera_id].undistort
+
     def _new_grid(self, block_count: int) -> o3d.t.geometry.VoxelBlockGrid:
         p = self.params
         return o3d.t.geometry.VoxelBlockGrid(

@@ -122,6 +122,16 @@ class MeshData:
         )
 
 
+def write_frame_mesh(job_dir: Path, trigger_index: int, mesh: MeshData, mesh_format: str) -> str:
+    """A job's mesh of one frame, ``<job>/frames/frame_NNNNNN.<format>`` in canonical order; returns its path
+    relative to the job folder (as the manifest records it)."""
+    frames = job_dir / "frames"
+    frames.mkdir(exist_ok=True)
+    path = frames / f"frame_{trigger_index:06d}.{mesh_format}"
+    write_mesh(mesh.canonical(), path)
+    return path.relative_to(job_dir).as_posix()
+
+
 def write_mesh(mesh: MeshData, path: Path) -> None:
     """Writes PLY (binary), OBJ or glTF binary (``.glb``) with vertex colours, atomically."""
     fmt = path.suffix.lower().lstrip(".")

@@ -23,14 +23,13 @@ from capture.reader import Take
 from reconstruct.background import BackgroundModel
 from reconstruct.cameras import load_cameras
 from reconstruct.errors import ReconstructError
-from reconstruct.meshdata import write_mesh
+from reconstruct.meshdata import write_frame_mesh
 from reconstruct.methods import FrameOutput, sync_set_of
 from reconstruct.pifu.checkpoint import CheckpointError, load_checkpoint
 from reconstruct.pifu.infer import DEFAULT_REFINE_BAND, extract_surface, hull_bounds, image_rect_in_crop
 from reconstruct.pifu.model import Variant
 from reconstruct.pifu.views import ViewBuilder
 from reconstruct.tsdf_method import METHOD as TSDF_METHOD
-from reconstruct.undistort import DepthUndistorter
 from reconstruct.volume import volume_from_rig_config
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -108,6 +107,14 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _check_view_size(view_size: int | None, image_size: int) -> None:
+    if view_size is not None and view_size != image_size:
+        raise ReconstructError(
+            f"view_size {view_size} does not match the model's image_size {image_size}: leave view_size unset "
+            "(the model's size is used) or pick a model trained at that size"
+        )
+
+
 class _Runner:
     def __init__(self, job: Any, params: dict[str, Any], context: dict[str, Any], variant: Variant) -> None:
         self.job = job
@@ -118,11 +125,7 @@ class _Runner:
         ck = load_checkpoint(Path(context["model_path"]), variant=variant)
         self.model = ck.model()
         size = self.model.cfg.image_size
-        if p.view_size is not None and p.view_size != size:
-            raise ReconstructError(
-                f"view_size {p.view_size} does not match the model's image_size {size}: leave view_size unset "
-                "(the model's size is used) or pick a model trained at that size"
-            )
+        _check_view_size(p.view_size, size)
         bg_name = context.get("background")
         background = BackgroundModel.load(Path(job.out) / bg_name) if bg_name else None
         self.volume = volume_from_rig_config(
@@ -131,7 +134,7 @@ class _Runner:
         self.builder = ViewBuilder(cams, self.volume, background, size)
         self._image = {}
         for c in cams:
-            und = DepthUndistorter(c.depth)
+            und = self.builder.undistorter(c.camera_id)
             self._image[c.camera_id] = (und.K, und.width, und.height)
 
     def run(self, trigger_index: int) -> FrameOutput:
@@ -171,10 +174,7 @@ class _Runner:
             min_component_share=p.min_component_share,
         )
         t3 = time.perf_counter()
-        frames = out_dir / "frames"
-        frames.mkdir(exist_ok=True)
-        mesh_path = frames / f"frame_{trigger_index:06d}.{self.job.mesh_format}"
-        write_mesh(mesh.canonical(), mesh_path)
+        mesh_rel = write_frame_mesh(out_dir, trigger_index, mesh, self.job.mesh_format)
         t4 = time.perf_counter()
         stage = stats.pop("timings_s")
         timings = {
@@ -189,7 +189,7 @@ class _Runner:
             cameras=views.n_views,
             bounds_m=[[round(float(x), 4) for x in b] for b in bounds],
         )
-        return FrameOutput({"mesh": mesh_path.relative_to(out_dir).as_posix()}, timings, stats)
+        return FrameOutput({"mesh": mesh_rel}, timings, stats)
 
 
 class PifuMethod:
@@ -210,12 +210,7 @@ class PifuMethod:
                 "--param model=FILE, or restore reconstruct/models/ from the repository"
             )
         ck = load_checkpoint(path, variant=self.variant)
-        view_size = params.get("view_size")
-        if view_size is not None and view_size != ck.net.image_size:
-            raise ReconstructError(
-                f"view_size {view_size} does not match the model's image_size {ck.net.image_size}: leave "
-                "view_size unset (the model's size is used) or pick a model trained at that size"
-            )
+        _check_view_size(params.get("view_size"), ck.net.image_size)
         ctx = TSDF_METHOD.prepare(job, params)
         info = {"sha256": _sha256(path), "net": ck.net.model_dump(mode="json"), "epoch": ck.epoch}
         return {**ctx, "model_path": str(path), "model_info": info}

@@ -10,7 +10,7 @@ from capture.reader import Take
 from reconstruct.background import BackgroundModel, build_background
 from reconstruct.cameras import load_cameras
 from reconstruct.fusion import TSDFFusion, TSDFParams
-from reconstruct.meshdata import write_mesh, write_points
+from reconstruct.meshdata import write_frame_mesh, write_points
 from reconstruct.methods import FrameOutput, sync_set_of
 from reconstruct.volume import volume_from_rig_config
 
@@ -36,13 +36,9 @@ class _Runner:
         t1 = time.perf_counter()
         result = self.fusion.fuse(sync_set)
         t2 = time.perf_counter()
-        frames = out_dir / "frames"
-        frames.mkdir(exist_ok=True)
-        mesh_path = frames / f"frame_{trigger_index:06d}.{self.job.mesh_format}"
-        write_mesh(result.mesh.canonical(), mesh_path)
-        outputs = {"mesh": mesh_path.relative_to(out_dir).as_posix()}
+        outputs = {"mesh": write_frame_mesh(out_dir, trigger_index, result.mesh, self.job.mesh_format)}
         if result.points_m is not None:
-            pts_path = frames / f"points_{trigger_index:06d}.ply"
+            pts_path = out_dir / "frames" / f"points_{trigger_index:06d}.ply"
             write_points(result.points_m, result.points_rgb, pts_path)
             outputs["points"] = pts_path.relative_to(out_dir).as_posix()
         t3 = time.perf_counter()

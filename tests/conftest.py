@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rig.config import RigConfig
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("ANNY_CACHE_DIR", str(REPO / ".cache" / "anny"))
@@ -20,6 +24,24 @@ def real_data_dir() -> Path | None:
         if c and Path(c).is_dir():
             return Path(c)
     return None
+
+
+def sim_4cam_at(width: int, height: int) -> RigConfig:
+    """configs/rigs/sim-4cam.yaml with every camera's colour and depth at ``width`` x ``height`` (fast renders)."""
+    from rig.config import Resolution, load_rig_config
+
+    rig = load_rig_config(REPO / "configs" / "rigs" / "sim-4cam.yaml")
+    res = Resolution(width=width, height=height)
+    cams = [
+        c.model_copy(
+            update={
+                "colour": c.colour.model_copy(update={"resolution": res}),
+                "depth": c.depth.model_copy(update={"resolution": res}),
+            }
+        )
+        for c in rig.cameras
+    ]
+    return rig.model_copy(update={"cameras": cams})
 
 
 def two_camera_config(tmp: Path) -> Path:

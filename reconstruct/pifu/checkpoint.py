@@ -10,13 +10,13 @@ differences named, never half-loaded.
 from __future__ import annotations
 
 import io
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from capture.manifest import atomic_write_bytes
 from reconstruct.errors import ReconstructError
 from reconstruct.pifu.model import MultiViewPifu, PifuNetConfig
 
@@ -63,12 +63,7 @@ def save_checkpoint(ck: Checkpoint, path: Path) -> None:
     buf = io.BytesIO()
     torch.save(data, buf)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(buf.getvalue())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _differences(a: PifuNetConfig, b: PifuNetConfig) -> str:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import logging
-import os
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from capture.manifest import atomic_write_bytes
 from capture.reader import Take
 from reconstruct.background import BackgroundModel, build_background
 from reconstruct.cameras import load_cameras
@@ -63,19 +63,11 @@ class PifuExample:
 
     def save(self, path: Path) -> None:
         """Writes one compressed .npz, atomically."""
-        v = self.views
         buf = io.BytesIO()
         np.savez_compressed(
             buf,
             format=np.int64(EXAMPLE_FORMAT),
-            # the views exactly as FrameViews.save encodes them
-            views_camera_ids=np.array(v.camera_ids),
-            views_rgb=(v.rgb * 255.0 + 0.5).astype(np.uint8),
-            views_mask=v.mask.astype(np.uint8),
-            views_depth_mm=np.round(v.depth_m * 1000.0).astype(np.uint16),
-            views_K=v.K,
-            views_T_cam_world=v.T_cam_world,
-            views_z_ref_m=v.z_ref_m,
+            **self.views.to_arrays("views_"),  # the views exactly as FrameViews.save encodes them
             points=self.points.astype(np.float32),
             labels=self.labels.astype(np.float32),
             colour_points=self.colour_points.astype(np.float32),
@@ -83,7 +75,7 @@ class PifuExample:
             take_id=np.array(self.take_id),
             trigger_index=np.int64(self.trigger_index),
         )
-        _atomic_write(Path(path), buf.getvalue())
+        atomic_write_bytes(Path(path), buf.getvalue())
 
     @classmethod
     def load(cls, path: Path) -> PifuExample:
@@ -99,17 +91,8 @@ class PifuExample:
                     f"{path} is not a PIFu example of format {EXAMPLE_FORMAT}: build it again with "
                     "'rig pifu data'"
                 )
-            views = FrameViews(
-                tuple(str(c) for c in z["views_camera_ids"]),
-                z["views_rgb"].astype(np.float32) / np.float32(255.0),
-                z["views_mask"].astype(np.float32),
-                z["views_depth_mm"].astype(np.float32) * np.float32(1e-3),
-                z["views_K"].astype(np.float32),
-                z["views_T_cam_world"].astype(np.float32),
-                z["views_z_ref_m"].astype(np.float32),
-            )
             return cls(
-                views,
+                FrameViews.from_arrays(z, "views_"),
                 z["points"],
                 z["labels"],
                 z["colour_points"],
@@ -121,15 +104,6 @@ class PifuExample:
 
 def example_name(take_id: str, trigger_index: int) -> str:
     return f"{take_id}_{trigger_index:06d}.npz"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _example_rng(seed: int, take_id: str, trigger_index: int) -> np.random.Generator:

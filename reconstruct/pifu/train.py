@@ -19,6 +19,7 @@ import math
 import random
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -225,20 +226,17 @@ class Trainer:
 
     # ---- steps
     def _losses(self, batch: Any, train: bool, gen: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Losses of a batch that :func:`collate` put on the training device."""
         views, points, labels, cpoints, crgb = batch
-        views = _to(views, self.device)
         if train and self.cfg.optim.augment and gen is not None:
-            views = type(views)(
-                _jitter(views.rgb, views.mask, gen), *(getattr(views, f) for f in _FIELDS[1:])
-            )
-        points, labels = points.to(self.device), labels.to(self.device)
+            views = replace(views, rgb=_jitter(views.rgb, views.mask, gen))
         enc = self.model.encode(views)
         stacks = self.model.query_all_stacks(enc, points) if train else [self.model.query(enc, points)]
         occ = sum(F.binary_cross_entropy_with_logits(lg, labels) for lg in stacks) / len(stacks)
         out = {"occ": occ, "logits": stacks[-1].detach(), "labels": labels}
         if self.cfg.net.colour and cpoints.shape[1] > 0:
-            pred = self.model.query_colour(enc, cpoints.to(self.device))
-            out["colour"] = F.l1_loss(pred, crgb.to(self.device))
+            pred = self.model.query_colour(enc, cpoints)
+            out["colour"] = F.l1_loss(pred, crgb)
         return out
 
     def _loss(self, parts: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -259,7 +257,7 @@ class Trainer:
         n = 0
         with torch.inference_mode():
             for i in range(len(self.val_set)):
-                parts = self._losses(collate([self.val_set[i]]), train=False)
+                parts = self._losses(collate([self.val_set[i]], self.device), train=False)
                 tot["occ"] += float(parts["occ"].detach())
                 tot["colour"] += float(parts.get("colour", torch.tensor(0.0)).detach())
                 pred = parts["logits"] > 0
@@ -304,7 +302,7 @@ class Trainer:
                 examples = [self.train_set[i] for i in idx]
                 if o.max_views:
                     examples = [_subset_views(e, o.max_views, gen) for e in examples]
-                parts = self._losses(collate(examples), train=True, gen=gen)
+                parts = self._losses(collate(examples, self.device), train=True, gen=gen)
                 loss = self._loss(parts)
                 for g in self.opt.param_groups:
                     g["lr"] = self._lr()
@@ -355,22 +353,11 @@ class Trainer:
                 progress({"epoch_done": row})
 
 
-_FIELDS = ("rgb", "mask", "depth_m", "K", "T_cam_world", "z_ref_m")
-
-
-def _to(views: Any, device: torch.device) -> Any:
-    if device.type == "cpu":
-        return views
-    return type(views)(*(getattr(views, f).to(device) for f in _FIELDS))
-
-
 def _subset_views(example: Any, k: int, gen: torch.Generator) -> Any:
     n = example.views.n_views
     if k >= n:
         return example
     idx = sorted(torch.randperm(n, generator=gen)[:k].tolist())
-    from dataclasses import replace
-
     return replace(example, views=example.views.select(idx))
 
 

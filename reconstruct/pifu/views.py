@@ -10,8 +10,10 @@ to ``size`` pixels; the pinhole ``K`` follows the crop. Points are projected wit
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -22,6 +24,7 @@ from reconstruct.background import BackgroundModel
 from reconstruct.cameras import FusionCamera
 from reconstruct.errors import ReconstructError
 from reconstruct.fusion import TSDFFusion, TSDFParams
+from reconstruct.undistort import DepthUndistorter
 from reconstruct.volume import CaptureVolume
 
 F32 = npt.NDArray[np.float32]
@@ -64,30 +67,38 @@ class FrameViews:
             self.z_ref_m[idx],
         )
 
-    def save(self, path: Path) -> None:
-        np.savez_compressed(
-            path,
-            camera_ids=np.array(self.camera_ids),
-            rgb=(self.rgb * 255.0 + 0.5).astype(np.uint8),
-            mask=self.mask.astype(np.uint8),
-            depth_mm=np.round(self.depth_m * 1000.0).astype(np.uint16),
-            K=self.K,
-            T_cam_world=self.T_cam_world,
-            z_ref_m=self.z_ref_m,
+    def to_arrays(self, prefix: str = "") -> dict[str, Any]:
+        """The stored encoding (rgb and mask uint8, depth uint16 mm), keys prefixed for sharing one .npz."""
+        return {
+            f"{prefix}camera_ids": np.array(self.camera_ids),
+            f"{prefix}rgb": (self.rgb * 255.0 + 0.5).astype(np.uint8),
+            f"{prefix}mask": self.mask.astype(np.uint8),
+            f"{prefix}depth_mm": np.round(self.depth_m * 1000.0).astype(np.uint16),
+            f"{prefix}K": self.K,
+            f"{prefix}T_cam_world": self.T_cam_world,
+            f"{prefix}z_ref_m": self.z_ref_m,
+        }
+
+    @classmethod
+    def from_arrays(cls, z: Mapping[str, npt.NDArray[Any]], prefix: str = "") -> FrameViews:
+        """The inverse of :meth:`to_arrays` (``z``: an opened .npz or a dict)."""
+        return cls(
+            tuple(str(c) for c in z[f"{prefix}camera_ids"]),
+            z[f"{prefix}rgb"].astype(np.float32) / np.float32(255.0),
+            z[f"{prefix}mask"].astype(np.float32),
+            z[f"{prefix}depth_mm"].astype(np.float32) * np.float32(1e-3),
+            z[f"{prefix}K"].astype(np.float32),
+            z[f"{prefix}T_cam_world"].astype(np.float32),
+            z[f"{prefix}z_ref_m"].astype(np.float32),
         )
+
+    def save(self, path: Path) -> None:
+        np.savez_compressed(path, **self.to_arrays())
 
     @classmethod
     def load(cls, path: Path) -> FrameViews:
         with np.load(path) as z:
-            return cls(
-                tuple(str(c) for c in z["camera_ids"]),
-                z["rgb"].astype(np.float32) / np.float32(255.0),
-                z["mask"].astype(np.float32),
-                z["depth_mm"].astype(np.float32) * np.float32(1e-3),
-                z["K"].astype(np.float32),
-                z["T_cam_world"].astype(np.float32),
-                z["z_ref_m"].astype(np.float32),
-            )
+            return cls.from_arrays(z)
 
 
 def _main_components(mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
@@ -141,13 +152,17 @@ class ViewBuilder:
     def close(self) -> None:
         self._fusion.close()
 
+    def undistorter(self, camera_id: str) -> DepthUndistorter:
+        """The camera's undistortion (the pinhole image the crops are cut from)."""
+        return self._fusion.undistorter(camera_id)
+
     def view(self, camera_id: str, frame: Frame) -> tuple[F32, F32, F32, F32, F32, float]:
         """One camera's crop: rgb (3,S,S), mask (1,S,S), depth (1,S,S), K (3,3), T_cam_world (4,4), z_ref."""
         if frame.depth_mm is None or frame.colour_bgr is None:
             raise ReconstructError(f"{camera_id}: PIFu needs colour and depth in every frame")
-        prep = self._fusion._cams[camera_id]
+        undistort = self.undistorter(camera_id)
         depth: U16 = self._fusion.clean_depth(camera_id, frame.depth_mm)
-        colour = prep.undistort.colour(frame.colour_bgr)
+        colour = undistort.colour(frame.colour_bgr)
         mask = _main_components(depth > 0)
         depth = np.where(mask, depth, 0).astype(np.uint16)
         cu, cv, side = _crop_box(mask)
@@ -161,7 +176,7 @@ class ViewBuilder:
         d = cv2.warpAffine(depth, A, dsize, flags=cv2.INTER_NEAREST, borderValue=0)
         m = d > 0
         rgb = np.where(m[..., None], rgb, 0).astype(np.float32) / np.float32(255.0)
-        K = np.vstack([A, [0.0, 0.0, 1.0]]) @ prep.undistort.K
+        K = np.vstack([A, [0.0, 0.0, 1.0]]) @ undistort.K
         T_cam_world = np.linalg.inv(self._cams[camera_id].T_world_cam)
         dm = d.astype(np.float32) * np.float32(1e-3)
         z_ref = float(np.median(dm[m])) if m.any() else 2.0

@@ -127,21 +127,10 @@ def test_surface_samples_lie_on_their_triangles() -> None:
 @pytest.fixture(scope="module")
 def tiny_take(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 1-frame take of the sim-4cam subject (a skirt) at a small resolution."""
-    from rig.config import Resolution, load_rig_config
     from rig.sim.simtake import write_sim_take
+    from tests.conftest import sim_4cam_at
 
-    rig = load_rig_config(REPO / "configs" / "rigs" / "sim-4cam.yaml")
-    res = Resolution(width=480, height=300)
-    cams = [
-        c.model_copy(
-            update={
-                "colour": c.colour.model_copy(update={"resolution": res}),
-                "depth": c.depth.model_copy(update={"resolution": res}),
-            }
-        )
-        for c in rig.cameras
-    ]
-    rig = rig.model_copy(update={"cameras": cams})
+    rig = sim_4cam_at(480, 300)
     root = tmp_path_factory.mktemp("pifu-takes")
     write_sim_take(rig, root, "tiny", "subject", 1)
     return root / "tiny"

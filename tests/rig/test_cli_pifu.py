@@ -11,10 +11,10 @@ from typer.testing import CliRunner
 
 from calibration.transforms import look_at_T_world_cam
 from rig.cli import app
-from rig.config import Resolution, load_rig_config
 from rig.configio import dump_model
 from rig.errors import ConfigError
 from rig.pifu_data import PifuDataConfig, _pose_from_T, load_data_config, plan_subjects
+from tests.conftest import sim_4cam_at
 
 REPO = Path(__file__).resolve().parents[2]
 runner = CliRunner()
@@ -22,18 +22,7 @@ runner = CliRunner()
 
 def _tiny_rig(path: Path) -> Path:
     """sim-4cam at 320x200 (colour and depth): fast to render."""
-    rig = load_rig_config(REPO / "configs" / "rigs" / "sim-4cam.yaml")
-    res = Resolution(width=320, height=200)
-    cams = [
-        c.model_copy(
-            update={
-                "colour": c.colour.model_copy(update={"resolution": res}),
-                "depth": c.depth.model_copy(update={"resolution": res}),
-            }
-        )
-        for c in rig.cameras
-    ]
-    path.write_text(dump_model(rig.model_copy(update={"cameras": cams})))
+    path.write_text(dump_model(sim_4cam_at(320, 200)))
     return path
 
 
