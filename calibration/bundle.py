@@ -111,7 +111,7 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
 
     def __init__(
         self, intr: Intrinsics, board_pts: F64, pixels: F64, loss: LossName, scale_px: float,
-        dt_s: float | None = None,
+        dt_s: float | None = None, jitter: bool = False,
     ) -> None:  # fmt: skip
         super().__init__()
         self.model, self.width, self.height = intr.model, intr.width, intr.height
@@ -122,23 +122,28 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
         self.loss: LossName = loss
         self.scale_px = scale_px
         self.set_num_residuals(2 * len(pixels))
-        # with a frame time: a 4th block (the camera's clock offset, s) and the view's board velocity
+        # with a frame time: a 4th block (the camera's clock offset, s), with jitter a 5th (this frame's own
+        # time correction, s), and the view's board velocity
         self.dt_s = dt_s
-        self.w, self.u = np.zeros(3), np.zeros(3)
-        self.set_parameter_block_sizes([6, 6, self.n_intr] + ([1] if dt_s is not None else []))
+        self.w, self.u, self.dw, self.du = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
+        timed = [1] if dt_s is not None else []
+        self.set_parameter_block_sizes([6, 6, self.n_intr] + timed + (timed if jitter else []))
 
-    def moved_points(self, offset: F64 | None) -> tuple[F64, F64 | None]:
+    def moved_points(self, offset: F64 | None, jitter: F64 | None = None) -> tuple[F64, F64 | None]:
         """Board points at this camera's instant (N, 3) and their derivative by the offset (N, 3)."""
         if self.dt_s is None or offset is None:
             return self.board_pts, None
-        tau = self.dt_s + float(offset[0])
-        rotated = self.board_pts @ rotvec_to_R(tau * self.w).T
-        return rotated + tau * self.u, np.cross(self.w, rotated) + self.u
+        tau = self.dt_s + float(offset[0]) + (float(jitter[0]) if jitter is not None else 0.0)
+        w, u = self.w + tau * self.dw, self.u + tau * self.du  # rates at tau
+        rotated = self.board_pts @ rotvec_to_R(tau * (self.w + 0.5 * tau * self.dw)).T
+        return rotated + tau * (self.u + 0.5 * tau * self.du), np.cross(w, rotated) + u
 
-    def raw_errors(self, cam: F64, board: F64, intr_p: F64, offset: F64 | None = None) -> F64:
+    def raw_errors(
+        self, cam: F64, board: F64, intr_p: F64, offset: F64 | None = None, jitter: F64 | None = None
+    ) -> F64:
         """Unmasked, un-robustified pixel errors (N, 2)."""
         Rb, Rc = rotvec_to_R(board[:3]), rotvec_to_R(cam[:3])
-        Xb, _d = self.moved_points(offset)
+        Xb, _d = self.moved_points(offset, jitter)
         Xc = (Xb @ Rb.T + board[3:]) @ Rc.T + cam[3:]
         uv, _jp, _jk = project_params(self.model, np.asarray(intr_p, dtype=np.float64), Xc, want_jac=False)
         return np.asarray(uv - self.pixels, dtype=np.float64)
@@ -148,7 +153,9 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
         if not (intr_p[0] > 0 and intr_p[1] > 0):
             return False
         Rb, Rc = rotvec_to_R(board[:3]), rotvec_to_R(cam[:3])
-        Xb, dXb = self.moved_points(parameters[3] if len(parameters) > 3 else None)
+        Xb, dXb = self.moved_points(
+            parameters[3] if len(parameters) > 3 else None, parameters[4] if len(parameters) > 4 else None
+        )
         Xw = Xb @ Rb.T + board[3:]
         Xc = Xw @ Rc.T + cam[3:]
         if np.any(Xc[:, 2] <= 1e-6):
@@ -188,9 +195,13 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
                 jacobians[1][:] = Jpose[:, :, 6:].ravel()
         if jacobians[2] is not None:
             jacobians[2][:] = robust(Jk).ravel()
-        if len(jacobians) > 3 and jacobians[3] is not None and dXb is not None:
-            Jt = np.matmul(Jp, (dXb @ (Rc @ Rb).T)[:, :, None])  # (N, 2, 1)
-            jacobians[3][:] = robust(Jt).ravel()
+        if len(jacobians) > 3 and dXb is not None and any(j is not None for j in jacobians[3:]):
+            Jt = robust(
+                np.matmul(Jp, (dXb @ (Rc @ Rb).T)[:, :, None])
+            ).ravel()  # (N, 2, 1): offset, jitter alike
+            for j in jacobians[3:]:
+                if j is not None:
+                    j[:] = Jt
         return True
 
 
@@ -210,21 +221,34 @@ class PriorCost(pyceres.CostFunction):  # type: ignore[misc]
         return True
 
 
-def view_velocities(T_ref_board: dict[int, F64], view_time: dict[int, float]) -> dict[int, tuple[F64, F64]]:
-    """Each view's board velocity (w rad/s, u m/s, in its board frame) from the neighbouring views' poses."""
+def view_velocities(
+    T_ref_board: dict[int, F64], view_time: dict[int, float]
+) -> dict[int, tuple[F64, F64, F64, F64]]:
+    """Each view's board motion in its board frame: angular velocity w (rad/s), velocity u (m/s) and their rates
+    (rad/s^2, m/s^2), from a quadratic through the neighbouring views' poses (velocity only with one neighbour)."""
     from scipy.spatial.transform import Rotation
 
-    out: dict[int, tuple[F64, F64]] = {}
-    for v, T in T_ref_board.items():
-        rates = []
-        for n in (v - 1, v + 1):
-            if n in T_ref_board and n in view_time and v in view_time and view_time[n] != view_time[v]:
+    out: dict[int, tuple[F64, F64, F64, F64]] = {}
+    zero = np.zeros(3)
+    order = sorted((v for v in T_ref_board if v in view_time), key=lambda v: (view_time[v], v))
+    gaps = np.diff([view_time[v] for v in order])
+    max_gap = 3.0 * float(np.median(gaps[gaps > 0])) if np.any(gaps > 0) else 0.0
+    for i, v in enumerate(order):  # neighbours: the views just before and after in time (every n-th set kept)
+        T = T_ref_board[v]
+        steps = []
+        for n in order[max(i - 1, 0) : i] + order[i + 1 : i + 2]:
+            if 0.0 < abs(view_time[n] - view_time[v]) <= max_gap:
                 rel = invert_T(T) @ T_ref_board[n]
-                dt = view_time[n] - view_time[v]
-                rates.append(np.concatenate([Rotation.from_matrix(rel[:3, :3]).as_rotvec(), rel[:3, 3]]) / dt)
-        if rates:
-            m = np.mean(rates, axis=0)
-            out[v] = (m[:3], m[3:])
+                d = np.concatenate([Rotation.from_matrix(rel[:3, :3]).as_rotvec(), rel[:3, 3]])
+                steps.append((view_time[n] - view_time[v], d))
+        if len(steps) == 2:  # d(t) = t x + t^2 / 2 y through both neighbours
+            (t1, d1), (t2, d2) = steps
+            A = np.array([[t1, 0.5 * t1 * t1], [t2, 0.5 * t2 * t2]])
+            x, y = np.linalg.solve(A, np.stack([d1, d2]))
+            out[v] = (x[:3], x[3:], y[:3], y[3:])
+        elif steps:
+            t1, d1 = steps[0]
+            out[v] = (d1[:3] / t1, d1[3:] / t1, zero, zero)
     return out
 
 
@@ -242,6 +266,11 @@ class BundleOptions:
     fixed_params: tuple[int, ...] = ()  # intrinsic parameter indices held (e.g. (8,): k3 of pinhole-radtan)
     time_offsets: bool = False  # per-camera clock offsets, for observations with frame times (see above)
     max_offset_s: float = 0.1
+    max_time_rounds: int = 10  # rounds allowed while the clock offsets still move
+    offset_settle_s: float = 2e-4  # ... by more than this
+    frame_jitter_s: float | None = (
+        None  # with time_offsets: each frame's own time correction, this prior sigma
+    )
     priors: dict[str, tuple[F64, F64]] = field(default_factory=dict)  # camera -> (mean, sigma) of its params
 
 
@@ -260,6 +289,9 @@ class BundleResult:
     initial_cost: float
     final_cost: float
     time_offsets_s: dict[str, float] = field(default_factory=dict)  # per camera, when estimated
+    frame_jitter_s: dict[tuple[str, int], float] = field(
+        default_factory=dict
+    )  # (camera, view), when estimated
 
 
 def bundle_adjust(
@@ -279,6 +311,8 @@ def bundle_adjust(
     timed = opt.time_offsets and all(np.isfinite(o.time_s) for o in observations)
     view_time = _view_times(observations) if timed else {}
     offset_p = {c: np.zeros(1) for c in cam_p} if timed else {}
+    jittered = timed and opt.frame_jitter_s is not None
+    jitter_p: dict[tuple[str, int], F64] = {}
     problem = pyceres.Problem()
     costs: list[tuple[Observation, ViewCost]] = []
     for o in observations:
@@ -286,9 +320,15 @@ def bundle_adjust(
             continue
         dt = o.time_s - view_time[o.view] if timed else None
         cost = ViewCost(intrinsics[o.camera_id], board_points[(o.camera_id, o.view)], o.pixels, opt.loss,
-                        opt.loss_scale_px, dt)  # fmt: skip
+                        opt.loss_scale_px, dt, jitter=jittered)  # fmt: skip
         blocks = [cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id]]
-        problem.add_residual_block(cost, None, blocks + ([offset_p[o.camera_id]] if timed else []))
+        if timed:
+            blocks.append(offset_p[o.camera_id])
+        if jittered and opt.frame_jitter_s is not None:
+            jitter_p[(o.camera_id, o.view)] = j = np.zeros(1)
+            blocks.append(j)
+            problem.add_residual_block(PriorCost(np.zeros(1), np.array([opt.frame_jitter_s])), None, [j])
+        problem.add_residual_block(cost, None, blocks)
         costs.append((o, cost))
     if not costs:
         raise CalibrationError("nothing to adjust: no observation has both a camera and a board pose")
@@ -314,12 +354,13 @@ def bundle_adjust(
     def refresh_velocities() -> None:
         vel = view_velocities({v: vec_to_pose(b) for v, b in board_p.items()}, view_time)
         for o, cost in costs:
-            cost.w, cost.u = vel.get(o.view, (np.zeros(3), np.zeros(3)))
+            cost.w, cost.u, cost.dw, cost.du = vel.get(o.view, (np.zeros(3),) * 4)
 
     def errors_of(o: Observation, cost: ViewCost) -> F64:
         return cost.raw_errors(
-            cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id], offset_p.get(o.camera_id)
-        )
+            cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id], offset_p.get(o.camera_id),
+            jitter_p.get((o.camera_id, o.view)),
+        )  # fmt: skip
 
     so = pyceres.SolverOptions()
     so.linear_solver_type = pyceres.LinearSolverType.DENSE_SCHUR
@@ -331,7 +372,10 @@ def bundle_adjust(
     so.num_threads = 2
     rounds = rejected = iterations = 0
     converged, message, initial_cost, final_cost = False, "", float("nan"), float("nan")
-    for rounds in range(1, opt.max_rounds + 1):
+    # with clock offsets the views' velocities come from the board poses being solved: each round refreshes them,
+    # and the rounds go on (up to max_time_rounds) until the offsets settle
+    last_offsets = {c: float("inf") for c in offset_p}
+    for rounds in range(1, max(opt.max_rounds, opt.max_time_rounds if timed else 0) + 1):
         if timed:
             refresh_velocities()
         summary = pyceres.SolverSummary()
@@ -357,7 +401,12 @@ def bundle_adjust(
         rejected += new
         log.info("bundle round %d: cost %.4g -> %.4g, %d corners rejected (> %.2f px)", rounds,
                  summary.initial_cost, summary.final_cost, new, thresh)  # fmt: skip
-        if new <= opt.settle_fraction * norms.size:  # nothing (or a handful) left to reject: done
+        moved = max((abs(float(p[0]) - last_offsets[c]) for c, p in offset_p.items()), default=0.0)
+        last_offsets = {c: float(p[0]) for c, p in offset_p.items()}
+        settled = new <= opt.settle_fraction * norms.size  # nothing (or a handful) left to reject
+        if settled and moved <= opt.offset_settle_s:
+            break
+        if rounds >= opt.max_rounds and (not timed or moved <= opt.offset_settle_s):
             break
     errors: dict[tuple[str, int], F64] = {}
     inlier: dict[tuple[str, int], npt.NDArray[np.bool_]] = {}
@@ -382,6 +431,7 @@ def bundle_adjust(
         initial_cost=initial_cost,
         final_cost=final_cost,
         time_offsets_s={c: float(p[0]) for c, p in offset_p.items()},
+        frame_jitter_s={k: float(p[0]) for k, p in jitter_p.items()},
     )
 
 

@@ -232,6 +232,22 @@ def software_versions() -> dict[str, str]:
     return out
 
 
+def timing_quality(result: Any, cid: str) -> dict[str, float]:
+    """Clock offset and frame-time jitter figures of one camera, when the solve estimated them (ms)."""
+    out: dict[str, float] = {}
+    if cid in result.time_offsets_s:
+        out["clock_offset_ms"] = 1000.0 * result.time_offsets_s[cid]
+    jitter = result.bundle.frame_jitter_s
+    if jitter:
+        seen: dict[int, int] = {}
+        for _c, v in jitter:
+            seen[v] = seen.get(v, 0) + 1
+        own = [j for (c, v), j in jitter.items() if c == cid and seen[v] > 1]  # shared views: observable
+        if own:
+            out["frame_jitter_ms_rms"] = 1000.0 * float(np.sqrt(np.mean(np.square(own))))
+    return out
+
+
 def from_result(
     result: Any,
     *,
@@ -245,6 +261,7 @@ def from_result(
     for cid in result.camera_ids:
         q = dict(result.reprojection[cid].to_dict())
         q.update({f"board_distance_{k}": v for k, v in result.board_distance_mm[cid].items()})
+        q.update(timing_quality(result, cid))
         cams[cid] = camera_entry(
             result.intrinsics[cid], result.T_world_cam[cid], source=result.intrinsics_init[cid].source,
             quality=_clean(q), T_colour_depth=(T_colour_depth or {}).get(cid),

@@ -187,6 +187,8 @@ class AprilGridDetector:
         tag_ids, quads = tag_ids[keep], quads[keep]
         if tag_ids.size == 0:
             return TargetDetection.none(ids.ravel())
+        if refine and 2 <= tag_ids.size < n:
+            tag_ids, quads = self._complete_grid(grey, tag_ids, quads)
         inside = np.ones(quads.shape[:2], dtype=bool)
         if refine:
             quads, inside = self._refine(grey, quads)
@@ -197,6 +199,80 @@ class AprilGridDetector:
         return TargetDetection(
             corner_ids, pts[order], self.target.board_points(corner_ids), tag_ids.astype(np.int32)
         )
+
+    def _complete_grid(
+        self, grey: npt.NDArray[np.uint8], tag_ids: npt.NDArray[np.int64], quads: F64
+    ) -> tuple[npt.NDArray[np.int64], F64]:
+        """Adds the tags aruco missed, looked for where the found ones say they are.
+
+        aruco finds a tag from its thresholded outline; on a fisheye's bent edges, or where blur merges a small
+        tag with its corner squares, the outline is lost although the tag is legible. A missing tag next to
+        found ones gets its corners from a homography of its neighbours' (edge-line refined) corners (board ->
+        image: local enough for a fisheye), then its own edge lines, and is kept only if its bits then read as
+        exactly that tag, upright. Rounds repeat while tags are added (each round's tags are the next one's
+        neighbours).
+        """
+        t = self.target
+        first, cols = t.code_offset, t.tag_cols
+        refined = _edge_line_corners(grey, quads, self._reach_fraction)
+        found = {int(i): q for i, q in zip(tag_ids.tolist(), refined, strict=True)}
+        h, w = grey.shape
+        for _round in range(8):
+            added = 0
+            for m in range(first, first + t.n_tags):
+                if m in found:
+                    continue
+                r, c = divmod(m - first, cols)
+                near = sorted(
+                    (max(abs((j - first) // cols - r), abs((j - first) % cols - c)), j) for j in found
+                )
+                nbrs = [j for d, j in near if d <= 1] or [j for d, j in near if d <= 2]
+                if len(nbrs) < 2:
+                    continue
+                src = t.board_points(np.array([j * 4 + k for j in nbrs for k in range(4)]))[:, :2]
+                H, _ = cv2.findHomography(src, np.concatenate([found[j] for j in nbrs]), 0)
+                if H is None:
+                    continue
+                board = t.board_points(m * 4 + np.arange(4))[:, :2]
+                guess = np.asarray(
+                    cv2.perspectiveTransform(board[None].astype(np.float64), H), dtype=np.float64
+                )
+                edge = float(np.linalg.norm(guess[0] - np.roll(guess[0], -1, axis=0), axis=1).min())
+                x, y = guess[0, :, 0], guess[0, :, 1]
+                if edge < 8 or min(x.min(), y.min()) < 1.0 or x.max() > w - 2 or y.max() > h - 2:
+                    continue  # too small to read, or (partly) outside the image
+                quad = _edge_line_corners(grey, guess, self._reach_fraction)[0]
+                if self._decodes_as(grey, quad, m):
+                    found[m] = quad
+                    added += 1
+            if added == 0:
+                break
+        ids = np.array(sorted(found), dtype=np.int64)
+        return ids, np.stack([found[int(i)] for i in ids])
+
+    def _decodes_as(self, grey: npt.NDArray[np.uint8], quad: F64, tag_id: int) -> bool:
+        """Whether the tag whose corners (aruco's order) are ``quad`` reads as ``tag_id``, upright."""
+        d = aruco_dictionary(self.target.dictionary)
+        b = self.target.border_bits
+        n = int(d.markerSize) + 2 * b
+        canon = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
+        H = cv2.getPerspectiveTransform(canon, quad.astype(np.float32))
+        sub = (np.arange(3) + 1.0) / 4.0  # 3 x 3 samples in the middle of each cell
+        g = (np.arange(n)[:, None] + sub[None, :]).ravel()
+        xx, yy = np.meshgrid(g, g)
+        at = cv2.perspectiveTransform(np.stack([xx, yy], axis=-1).reshape(1, -1, 2).astype(np.float64), H)[0]
+        vals = ndimage.map_coordinates(grey.astype(np.float32), [at[:, 1], at[:, 0]], order=1, mode="nearest")
+        cells = vals.reshape(n, 3, n, 3).mean(axis=(1, 3))
+        lo, hi = np.percentile(cells, [5, 95])
+        if hi - lo < 20:  # no contrast: no tag
+            return False
+        bits = cells > 0.5 * (lo + hi)
+        ring = np.ones((n, n), dtype=bool)
+        ring[b:-b, b:-b] = False
+        if bits[ring].mean() > 0.05:  # the black border must be there
+            return False
+        ok, idx, rotation = d.identify(bits[b:-b, b:-b].astype(np.uint8), 0.6)
+        return bool(ok) and int(idx) == tag_id and int(rotation) == 0
 
     def _refine(self, grey: npt.NDArray[np.uint8], quads: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
         """Refined corners (T, 4, 2) and which of them lie inside the image (T, 4) (the others are dropped)."""

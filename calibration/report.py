@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.calibfile import now_iso
+from calibration.calibfile import now_iso, timing_quality
 
 
 def _plt() -> Any:
@@ -219,6 +219,16 @@ def write_report(
         i = result.intrinsics[cid]
         lines.append(f"| {cid} | {i.fx:.2f} | {i.fy:.2f} | {i.cx:.2f} | {i.cy:.2f} | "
                      f"{', '.join(f'{d:.5f}' for d in i.dist)} |")  # fmt: skip
+    if result.time_offsets_s:
+        lines += ["", "## Frame times", "", "Clock offset: added to a camera's frame times to give its exposure "
+                  "in the reference camera's clock. Frame jitter: RMS of the per-frame corrections, over views "
+                  "another camera shares (when estimated).", "", "| camera | clock offset ms | frame jitter ms |",
+                  "|---|---|---|"]  # fmt: skip
+        for cid in result.camera_ids:
+            t = timing_quality(result, cid)
+            lines.append(
+                f"| {cid} | {_f(t.get('clock_offset_ms'), 1)} | {_f(t.get('frame_jitter_ms_rms'), 1)} |"
+            )
     if result.warnings:
         lines += ["", "## Warnings", ""] + [f"- {w}" for w in result.warnings]
     lines += ["", "## Coverage", "", "![coverage](coverage.png)", "", "## Co-visibility", "",

@@ -64,6 +64,9 @@ class SolveOptions:
     fix_frame_shifts: bool = (
         False  # relabel a camera whose frames are a whole sync set off (init.frame_shifts)
     )
+    frame_jitter_ms: float | None = (
+        None  # with time_offsets: each frame's own time correction (prior sigma, ms)
+    )
     frame_shift_gain: float = 2.0  # ... when its poses agree this many times better at that shift
 
 
@@ -128,6 +131,7 @@ def solve(
     if opt.reference is not None and opt.reference not in obs.camera_ids:
         raise CalibrationError(f"reference camera {opt.reference!r} is not among {', '.join(obs.camera_ids)}")
     ref = opt.reference or obs.camera_ids[0]
+    _check_time_options(obs, opt)
     cov = check_connected(obs, min_views=opt.min_views)
     timings["graph"] = time.perf_counter() - t0
     # intrinsics
@@ -174,11 +178,19 @@ def solve(
         BundleOptions(optimise_intrinsics=opt.optimise_intrinsics, loss=opt.loss, loss_scale_px=opt.loss_scale_px,
                       reject_sigma=opt.reject_sigma, max_rounds=opt.max_rounds, fix_intrinsics_of=fixed,
                       fixed_params=(8,) if opt.fix_k3 and opt.model == "pinhole-radtan" else (),
-                      time_offsets=timed, priors=priors),
+                      time_offsets=timed, priors=priors,
+                      frame_jitter_s=None if opt.frame_jitter_ms is None else opt.frame_jitter_ms / 1000.0),
     )  # fmt: skip
     timings["bundle"] = time.perf_counter() - t
     stats = {c: reprojection_stats(result.errors, result.inlier, c) for c in obs.camera_ids}
     warnings = _diagnose(stats, result, opt)
+    warnings += [
+        f"{c}: its clock offset ran to the {1000 * MAX_OFFSET_S:.0f} ms bound ({1000 * d:+.0f} ms): its frames are "
+        "probably whole sync sets off in the sync table (try fix_frame_shifts / --fix-frame-shifts, on every "
+        "sync set: not with --every)"
+        for c, d in result.time_offsets_s.items()
+        if abs(d) >= 0.98 * MAX_OFFSET_S
+    ]
     warnings += [
         f"{c}: its frames are {abs(s)} sync set(s) {'late' if s < 0 else 'early'} in the sync table (its board "
         f"poses agree with the other cameras' only when moved {s:+d}): relabelled; fix the sync table / trigger"
@@ -242,6 +254,24 @@ def _fix_frame_shifts(
     ]  # fmt: skip
     log.warning("frame shifts found (camera: sync sets): %s", shifted)
     return ObservationSet(list(obs.camera_ids), dict(obs.image_sizes), moved), shifted
+
+
+MAX_OFFSET_S = BundleOptions().max_offset_s
+
+
+def _check_time_options(obs: ObservationSet, opt: SolveOptions) -> None:
+    if opt.frame_jitter_ms is not None and not opt.time_offsets:
+        raise CalibrationError(
+            "a frame jitter (--frame-jitter-ms) refines the frame times of free-running cameras: it needs "
+            "their clock offsets (--time-offsets) too"
+        )
+    missing = sum(not np.isfinite(o.time_s) for o in obs.observations)
+    if opt.time_offsets and missing:
+        raise CalibrationError(
+            f"clock offsets (--time-offsets) need a time for every frame; {missing} of "
+            f"{len(obs.observations)} observations have none (a sync table without a frame_time column, or a "
+            "take): add the column (seconds), or drop --time-offsets"
+        )
 
 
 def _has_times(obs: ObservationSet) -> bool:

@@ -8,7 +8,8 @@ detection; this checks the solver alone, precisely.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -146,3 +147,68 @@ def synthesize(
     return SyntheticSession(
         ObservationSet(list(intrinsics), sizes, obs), intrinsics, T_world_cam, T_world_board, noise_px
     )
+
+
+@dataclass
+class UnsyncedSession:
+    """A board moved continuously past free-running cameras; frame times as a webcam's sync table has them."""
+
+    session: (
+        SyntheticSession  # observations with time_s (stamps); T_world_board at each view's nominal instant
+    )
+    phase_s: dict[str, float]  # per camera: its exposure of view v is this long after the view's instant
+    latency_s: dict[str, float]  # per camera: stamp - exposure, constant part
+    jitter_s: dict[tuple[str, int], float]  # (camera, view): the stamp's random part
+    board_at: Callable[[float], F64]  # the true T_world_board at any instant (s)
+
+
+def unsynced_session(
+    target: AprilGridTarget | CharucoTarget,
+    intrinsics: dict[str, Intrinsics],
+    T_world_cam: dict[str, F64],
+    *,
+    n_views: int,
+    fps: float = 10.0,
+    key_every_s: float = 2.0,
+    phase_s: dict[str, float] | None = None,
+    latency_s: dict[str, float] | None = None,
+    jitter_sigma_s: float = 0.004,
+    noise_px: float = 0.3,
+    seed: int = 0,
+) -> UnsyncedSession:
+    """Views every 1/fps s of a board moving smoothly through ``board_trajectory``'s poses (a cubic spline in
+    position, a rotation spline in orientation, one key pose every ``key_every_s``). Free-running cameras: camera c
+    exposes view v at t_v + ``phase_s[c]`` and stamps it ``latency_s[c]`` plus N(0, jitter_sigma_s) later
+    (frames stamped on arrival). ``session.T_world_board[v]`` is the board at t_v."""
+    from scipy.interpolate import CubicSpline
+    from scipy.spatial.transform import Rotation, RotationSpline
+
+    rng = np.random.default_rng(seed + 1)
+    n_keys = int(np.ceil(n_views / fps / key_every_s)) + 2
+    keys = board_trajectory(target, T_world_cam, n_keys, seed=seed, max_tilt_deg=35.0)
+    kt = np.arange(n_keys) * key_every_s
+    rot = RotationSpline(kt, Rotation.from_matrix(np.stack([keys[k][:3, :3] for k in range(n_keys)])))
+    pos = CubicSpline(kt, np.stack([keys[k][:3, 3] for k in range(n_keys)]))
+
+    def pose_at(t: float) -> F64:
+        return make_T(rot(t).as_matrix(), pos(t))
+
+    lat = latency_s or {c: 0.0 for c in T_world_cam}
+    phase = phase_s or {c: 0.0 for c in T_world_cam}
+    t_view = {v: key_every_s + v / fps for v in range(n_views)}
+    obs: list[Observation] = []
+    jitter: dict[tuple[str, int], float] = {}
+    for v, t in t_view.items():
+        for cid in T_world_cam:  # each camera sees the board where it is at its own exposure
+            te = t + phase.get(cid, 0.0)
+            one = synthesize(target, {cid: intrinsics[cid]}, {cid: T_world_cam[cid]}, {v: pose_at(te)},
+                             noise_px=noise_px, seed=(seed * 100003 + v) * 64 + len(obs) % 64)  # fmt: skip
+            for o in one.observations.observations:
+                jitter[(cid, v)] = j = float(rng.normal(0.0, jitter_sigma_s))
+                obs.append(replace(o, time_s=te + lat.get(cid, 0.0) + j))
+    sizes = {c: (i.width, i.height) for c, i in intrinsics.items()}
+    session = SyntheticSession(
+        ObservationSet(list(intrinsics), sizes, obs), intrinsics, T_world_cam,
+        {v: pose_at(t) for v, t in t_view.items()}, noise_px,
+    )  # fmt: skip
+    return UnsyncedSession(session, dict(phase), dict(lat), jitter, pose_at)

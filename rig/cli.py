@@ -36,7 +36,7 @@ app.add_typer(stream_app, name="stream")
 app.add_typer(record_app, name="record")
 
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # error lines unbroken: paths in them stay copyable
 log = logging.getLogger("rig")
 
 REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"

@@ -128,6 +128,9 @@ def _print_summary(summary: dict[str, Any], title: str) -> None:
     gt = summary.get("ground_truth")
     if gt:
         cols += ["rot err deg", "trans err mm"]
+    timed = any("clock_offset_ms" in c["quality"] for c in summary["cameras"].values())
+    if timed:
+        cols += ["clock offset ms", "frame jitter ms"]
     for c in cols:
         table.add_column(c)
     for cid, cam in summary["cameras"].items():
@@ -140,6 +143,11 @@ def _print_summary(summary: dict[str, Any], title: str) -> None:
             row += [
                 f"{g.get('rotation_error_deg', float('nan')):.4f}",
                 f"{g.get('translation_error_mm', float('nan')):.2f}",
+            ]
+        if timed:
+            row += [
+                f"{q.get('clock_offset_ms', float('nan')):+.1f}",
+                f"{q.get('frame_jitter_ms_rms', float('nan')):.1f}",
             ]
         table.add_row(*(escape(r) for r in row))
     console.print(table)
@@ -249,6 +257,29 @@ def register(app: typer.Typer) -> None:
             str | None, typer.Option(help="camera fixing the gauge (default: the first)")
         ] = None,
         depth_check: Annotated[bool, typer.Option(help="check depth against the board plane (takes)")] = True,
+        time_offsets: Annotated[
+            bool,
+            typer.Option(
+                "--time-offsets",
+                help="free-running cameras (webcams): estimate each camera's clock offset from the frame times "
+                "of the sync table, with the board's motion between views",
+            ),
+        ] = False,
+        frame_jitter_ms: Annotated[
+            float | None,
+            typer.Option(
+                min=0.1,
+                help="with --time-offsets: also a time correction per frame, a Gaussian prior of this sigma "
+                "(frames stamped on arrival: 5 ms for USB webcams)",
+            ),
+        ] = None,
+        fix_frame_shifts: Annotated[
+            bool,
+            typer.Option(
+                "--fix-frame-shifts",
+                help="move a camera whose frames sit whole sync sets off in the sync table (says so)",
+            ),
+        ] = False,
         as_json: JsonOpt = False,
     ) -> None:
         """Calibrate every camera (intrinsics and poses) from views of a target."""
@@ -278,6 +309,7 @@ def register(app: typer.Typer) -> None:
             model=cam_model, optimise_intrinsics=intrinsics, fix_k3=fix_k3,
             factory=inp.factory() if (inp is not None and factory) else {}, reference=reference,
             world=None if floor_view is None else WorldFrameSpec(floor_view, origin, origin_corner),  # type: ignore[arg-type]
+            time_offsets=time_offsets, frame_jitter_ms=frame_jitter_ms, fix_frame_shifts=fix_frame_shifts,
         )  # fmt: skip
         result = solve(obs, tgt, opts)
         gt = inp.ground_truth() if inp is not None else None
@@ -287,7 +319,8 @@ def register(app: typer.Typer) -> None:
             result,
             provenance={"input": str(input_path), "target_file": str(target), "options": {
                 "model": cam_model, "fix_k3": fix_k3, "optimise_intrinsics": intrinsics, "factory_start": factory,
-                "every": every, "floor_view": floor_view, "origin": origin}},
+                "every": every, "floor_view": floor_view, "origin": origin, "time_offsets": time_offsets,
+                "frame_jitter_ms": frame_jitter_ms, "fix_frame_shifts": fix_frame_shifts}},
             ground_truth=gt_errors,
             depth_checks=depth,
             # a take's depth is aligned to its colour on the device (docs/take-format.md)

@@ -15,7 +15,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextC
 from rig.errors import RigError
 
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # error lines unbroken: paths in them stay copyable
 
 pifu_app = typer.Typer(no_args_is_help=True, help="PIFu: training data, training, model export.")
 

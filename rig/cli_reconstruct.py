@@ -16,7 +16,7 @@ from rich.table import Table
 from rig.errors import RigError
 
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # error lines unbroken: paths in them stay copyable
 
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "configs" / "reconstruct"
 

@@ -4,13 +4,21 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from rig.config import RigConfig
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("ANNY_CACHE_DIR", str(REPO / ".cache" / "anny"))
+
+
+def pytest_collection_modifyitems(items: list[Any]) -> None:
+    """The longest tests first, so parallel workers (scripts/test.sh runs pytest -n) do not end on one of them."""
+    first = ("tests/test_demo.py", "tests/reconstruct/test_pifu_train.py", "tests/rig/web/test_page.py")
+    items.sort(
+        key=lambda item: next((i for i, f in enumerate(first) if item.nodeid.startswith(f)), len(first))
+    )
 
 
 def real_data_dir() -> Path | None:

@@ -81,7 +81,7 @@ def _full_solve() -> CalibrationResult:
     return solve(
         _observations(),
         load_target(TARGET),
-        SolveOptions(factory=intr, time_offsets=True, fix_frame_shifts=True),
+        SolveOptions(factory=intr, time_offsets=True, fix_frame_shifts=True, frame_jitter_ms=5.0),
     )
 
 
@@ -110,26 +110,26 @@ def test_camera_1_is_one_sync_set_late_in_the_table() -> None:
 
 def test_full_solve_from_factory_intrinsics_with_clock_offsets() -> None:
     """Intrinsics optimised from caliscope's as a prior (a device's factory calibration), camera 1 moved to the
-    sync sets it belongs to, each camera's clock offset estimated from the frame times. caliscope's published
-    errors are its single-camera intrinsic-stage RMS (cv2.calibrateCamera, a free board pose per frame, on
-    another recording): the issue's bound (published + 0.1 px) holds for cameras 0 and 1 (docs/calibration.md, Real data)."""
+    sync sets it belongs to, each camera's clock offset estimated from the frame times and each frame's own time
+    correction (5 ms prior: the webcams stamp frames on arrival). caliscope's published errors are its
+    single-camera intrinsic-stage RMS (cv2.calibrateCamera, a free board pose per frame, on another recording);
+    the issue's bound is published + 0.1 px per camera (docs/calibration.md, Real data)."""
     result = _full_solve()
     errs = _print_comparison("full solve", result)
     _intr, _T, published = _published()
     rms = {c: s.rms_px for c, s in result.reprojection.items()}
     print("warnings:", result.warnings)
     assert len(result.warnings) == 1 and result.warnings[0].startswith("1: its frames are 1 sync set(s) late")
-    for c in ("0", "1"):  # the issue's goal: 0.439 / 0.486 px measured
+    for c in rms:  # measured 0.366 / 0.406 / 0.442 / 0.407 px (goals 0.641 / 0.501 / 0.466 / 0.429)
         assert rms[c] <= published[c] + 0.1, (c, rms, published)
-    # not met: cameras 2 and 3 (0.603 / 0.488 px measured, 0.137 / 0.059 px above the goal); see the docs
-    assert rms["2"] <= published["2"] + 0.25, rms
-    assert rms["3"] <= published["3"] + 0.2, rms
-    assert max(rms.values()) < 0.65, rms  # 0.74-1.29 px without the frame shift and the clock offsets
     assert max(e["rotation_error_deg"] for e in errs.values()) < 1.5, errs
     assert max(e["translation_error_mm"] for e in errs.values()) < 12.0, errs
-    assert result.board_distance_mm["all"]["median_abs_mm"] < 0.3
-    for c in ("2", "3"):  # webcams stamp frames on arrival: tens of ms of latency between them
-        assert 0.01 < result.time_offsets_s[c] < 0.05, result.time_offsets_s
+    assert result.board_distance_mm["all"]["median_abs_mm"] < 0.25
+    for c in ("1", "2", "3"):  # webcams stamp frames on arrival: tens of ms of latency between them
+        assert 0.015 < result.time_offsets_s[c] < 0.05, result.time_offsets_s
+    # the per-frame corrections are a few ms (they would be ~0 on hardware-triggered cameras)
+    jitter = np.array(list(result.bundle.frame_jitter_s.values()))
+    assert 0.001 < float(np.std(jitter)) < 0.008, np.std(jitter)
 
 
 def test_sync_table_errors_say_what_to_do(tmp_path: Path) -> None:

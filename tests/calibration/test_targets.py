@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.detect import DetectionError, detect_target
+from calibration.detect import DetectionError, TargetDetection, detect_target
 from calibration.errors import CalibrationError, TargetError
 from calibration.target_io import dump_target, from_kalibr, load_target, parse_target
 from calibration.targets import AprilGridTarget, CharucoTarget
@@ -170,6 +170,61 @@ def test_euroc_aprilgrid_all_tags_with_two_border_bits() -> None:
     plain = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11))
     _c, ids, _r = plain.detectMarkers(grey)
     assert ids is None or len(ids) <= 1  # default markerBorderBits = 1
+
+
+@needs_real
+@pytest.mark.parametrize(
+    ("image", "cols", "offsets", "tags"),
+    [
+        ("EuRoC.png", 6, (0,), 36),
+        ("TUM_VI.png", 6, (0,), 36),  # fisheye, 1024 x 1024
+        ("right.png", 6, (0,), 36),  # fisheye, the board at the image's edge: aruco alone finds 20
+        ("r45.png", 6, (0,), 36),
+        ("top.png", 6, (0,), 36),  # aruco alone: 19, the top row touches the image border
+        ("top_right.png", 6, (0,), 36),  # aruco alone: 14
+        ("iphone.png", 11, (0,), 66),  # an 11 x 6 grid on a monitor, 1920 x 1080
+        ("two_boards.png", 6, (0, 36), 72),  # two grids, tags 0-35 and 36-71
+    ],
+)
+def test_real_aprilgrid_frames_every_tag_found(
+    image: str, cols: int, offsets: tuple[int, ...], tags: int
+) -> None:
+    """The counts of ../shared/data/real/README.md: every tag of every grid, each corner on its own tag."""
+    grey = cv2.imread(str(REAL / "aprilgrid-frames" / image), cv2.IMREAD_GRAYSCALE)
+    found = 0
+    for off in offsets:
+        t = AprilGridTarget(tag_cols=cols, tag_rows=6, tag_size_m=0.088, tag_spacing=0.3, code_offset=off)
+        det = detect_target(t, grey)
+        ids = det.marker_ids.tolist()
+        assert sorted(ids) == list(range(off, off + t.n_tags)), (image, sorted(set(t.tag_ids) - set(ids)))
+        found += len(ids)
+        assert len(det) >= 4 * t.n_tags - 4  # a corner or so may sit outside the image
+        # each tag read through the homography of its 4 corners shows the printed bits (measured: all cells but
+        # one, of one tag of top.png)
+        agree = _pattern_agreement(t, det, grey)
+        assert min(agree.values()) >= 0.97, (image, {k: v for k, v in agree.items() if v < 0.97})
+    assert found == tags
+
+
+def _pattern_agreement(t: AprilGridTarget, det: TargetDetection, grey: np.ndarray) -> dict[int, float]:
+    """Per tag, the share of its 10 x 10 cells (bits and border) whose grey level matches the print."""
+    n = 10  # 6 data bits + 2 x 2 border bits
+    cells = (np.arange(n) + 0.5) / n * t.tag_size_m
+    gx, gy = np.meshgrid(cells, cells)
+    out = {}
+    for tag in det.marker_ids.tolist():
+        sel = det.corner_ids // 4 == tag
+        if sel.sum() < 4:
+            continue
+        H, _ = cv2.findHomography(det.board_points_m[sel, :2], det.image_points_px[sel])
+        idx = tag - t.code_offset
+        origin = np.array([idx % t.tag_cols, idx // t.tag_cols]) * t.pitch_m
+        board_xy = np.stack([gx.ravel(), gy.ravel()], axis=1) + origin
+        px = cv2.perspectiveTransform(board_xy[None], H)[0].astype(np.float32)
+        seen = cv2.remap(grey, px[:, :1].T.copy(), px[:, 1:].T.copy(), cv2.INTER_LINEAR).ravel().astype(float)
+        bits = seen > 0.5 * (seen.min() + seen.max())
+        out[tag] = float(np.mean(bits == (t.sample(board_xy) > 0.5)))
+    return out
 
 
 @needs_real

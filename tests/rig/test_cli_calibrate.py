@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -39,14 +40,27 @@ def test_solve_report_export_on_real_videos_with_a_sync_table(tmp_path: Path) ->
     assert data_dir is not None
     videos = data_dir / "caliscope-charuco-4cam" / "calibration" / "extrinsic"
     out = tmp_path / "calib.yaml"
+    # webcams: free-running, frames stamped on arrival, camera 1 one set late in the table (docs/calibration.md)
     r = _rig("calibrate", "solve", str(videos), "--target", str(TARGETS / "caliscope-charuco.yaml"), "--out",
-             str(out), "--report", str(tmp_path / "report"), "--every", "2", "--json")  # fmt: skip
+             str(out), "--report", str(tmp_path / "report"), "--time-offsets", "--frame-jitter-ms", "5",
+             "--fix-frame-shifts", "--json")  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout)
     assert set(summary["cameras"]) == {"0", "1", "2", "3"}
-    # intrinsics too, from these frames only (12 corners per view): reprojection and the physical check stay good
-    assert summary["overall"]["rms_px"] < 1.0
-    assert summary["board_distance_mm"]["rmse_mm"] < 2.0
+    # intrinsics too, from these frames only (12 corners per view): every camera within the bound of
+    # caliscope's published error + 0.1 px (measured 0.350 / 0.418 / 0.443 / 0.400 px)
+    published = tomllib.loads((data_dir / "caliscope-charuco-4cam" / "camera_array.toml").read_text())[
+        "cameras"
+    ]
+    for cid, cam in summary["cameras"].items():
+        assert cam["quality"]["rms_px"] <= published[cid]["error"] + 0.1, (cid, cam["quality"])
+        assert "clock_offset_ms" in cam["quality"] and "frame_jitter_ms_rms" in cam["quality"]
+    assert 15.0 < summary["cameras"]["2"]["quality"]["clock_offset_ms"] < 50.0
+    assert [w.split(":")[0] for w in summary["warnings"]] == ["1"] and "1 sync set(s) late" in summary[
+        "warnings"
+    ][0]
+    assert summary["board_distance_mm"]["rmse_mm"] < 1.0
+    assert "## Frame times" in (tmp_path / "report" / "report.md").read_text()
     assert summary["ground_truth"] is None  # real data: no truth
     for name in ("report.md", "coverage.png", "covisibility.png", "residuals.png"):
         assert (tmp_path / "report" / name).stat().st_size > 500, name
@@ -65,6 +79,22 @@ def test_solve_report_export_on_real_videos_with_a_sync_table(tmp_path: Path) ->
     assert r.returncode == 2 and "--fix-k3" in r.stderr and "Traceback" not in r.stderr
     r = _rig("calibrate", "export", str(out), "--format", "ply")
     assert r.returncode == 2 and "unknown export format 'ply'" in r.stderr
+
+
+def test_time_flags_need_frame_times(tmp_path: Path) -> None:
+    data_dir = real_data_dir()
+    assert data_dir is not None
+    videos = data_dir / "caliscope-charuco-4cam" / "calibration" / "extrinsic"
+    r = _rig("calibrate", "solve", str(videos), "--target", str(TARGETS / "caliscope-charuco.yaml"),
+             "--frame-jitter-ms", "5", "--every", "10")  # fmt: skip
+    assert r.returncode == 2 and "needs their clock offsets (--time-offsets)" in r.stderr, r.stderr
+    table = tmp_path / "timestamps.csv"  # the same table without its frame_time column
+    rows = (videos / "timestamps.csv").read_text().splitlines()
+    table.write_text("\n".join(",".join(line.split(",")[:3]) for line in rows) + "\n")
+    r = _rig("calibrate", "solve", str(videos), "--target", str(TARGETS / "caliscope-charuco.yaml"),
+             "--sync-table", str(table), "--time-offsets", "--every", "10")  # fmt: skip
+    assert r.returncode == 2 and "add the column (seconds), or drop --time-offsets" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
 
 
 def test_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
