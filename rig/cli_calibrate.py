@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -49,9 +50,14 @@ class TakeInput:
         self._last_depth: np.ndarray | None = None
         self._depth_views = depth_views
         self._kept: dict[str, int] = {}
-        self.obs = detect_views(
+        self._times: dict[tuple[str, int], float] = {}  # each frame's rig time (s): --time-offsets
+        obs = detect_views(
             target, self._frames(every), camera_ids=self.take.camera_ids, on_detection=self._keep_depth
         )
+        timed = [
+            replace(o, time_s=self._times.get((o.camera_id, o.view), float("nan"))) for o in obs.observations
+        ]
+        self.obs = replace(obs, observations=timed)
 
     def _keep_depth(self, view: int, camera_id: str, n_corners: int) -> None:
         depth, self._last_depth = self._last_depth, None
@@ -67,6 +73,7 @@ class TakeInput:
                 if ti is None or ti % every or frame.colour_bgr is None:
                     continue
                 self._last_depth = frame.depth_mm if self._depth_views > 0 else None
+                self._times[(cid, ti)] = float(frame.rig_ts_s)
                 yield ti, cid, frame.colour_bgr
 
     def factory(self) -> dict[str, Any]:

@@ -70,7 +70,9 @@ def test_solve_report_export_on_real_videos_with_a_sync_table(tmp_path: Path) ->
     r = _rig("calibrate", "report", str(out), "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["cameras"]["2"]["quality"]["n_views"] > 10
     r = _rig("calibrate", "report", str(out))
-    assert r.returncode == 0 and "RMS px" in r.stdout
+    assert (
+        r.returncode == 0 and "RMS" in r.stdout and "clock" in r.stdout
+    )  # (rich wraps headings at 80 columns)
     for fmt, name in (("opencv", "cv.yaml"), ("nerfstudio", "transforms.json"), ("colmap", "colmap")):
         r = _rig("calibrate", "export", str(out), "--format", fmt, "--out", str(tmp_path / name))
         assert r.returncode == 0, r.stderr
