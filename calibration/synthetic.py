@@ -199,10 +199,10 @@ def unsynced_session(
     obs: list[Observation] = []
     jitter: dict[tuple[str, int], float] = {}
     for v, t in t_view.items():
-        for cid in T_world_cam:  # each camera sees the board where it is at its own exposure
+        for i, cid in enumerate(T_world_cam):  # each camera sees the board where it is at its own exposure
             te = t + phase.get(cid, 0.0)
             one = synthesize(target, {cid: intrinsics[cid]}, {cid: T_world_cam[cid]}, {v: pose_at(te)},
-                             noise_px=noise_px, seed=(seed * 100003 + v) * 64 + len(obs) % 64)  # fmt: skip
+                             noise_px=noise_px, seed=(seed * 100003 + v) * 64 + i)  # fmt: skip
             for o in one.observations.observations:
                 jitter[(cid, v)] = j = float(rng.normal(0.0, jitter_sigma_s))
                 obs.append(replace(o, time_s=te + lat.get(cid, 0.0) + j))

@@ -45,7 +45,11 @@ def _solve(offsets: bool, jitter_ms: float | None) -> CalibrationResult:
 
 
 def _medians(result: CalibrationResult) -> tuple[float, float]:
-    errs = pose_errors(result.T_world_cam, _session().session.T_world_cam)
+    return _medians_of(result, _session())
+
+
+def _medians_of(result: CalibrationResult, session: UnsyncedSession) -> tuple[float, float]:
+    errs = pose_errors(result.T_world_cam, session.session.T_world_cam)
     return (
         float(np.median([e["rotation_error_deg"] for e in errs.values()])),
         float(np.median([e["translation_error_mm"] for e in errs.values()])),
@@ -95,14 +99,22 @@ def test_clock_offsets_and_frame_jitter_are_recovered() -> None:
     assert corr < -0.8, corr  # a correction undoes the stamp's jitter: opposite sign
 
 
-def test_without_the_jitter_model_the_poses_are_worse() -> None:
-    """The same session with clock offsets only: every camera's residual is above the noise and the poses are
-    several times worse - what the jitter model buys on cameras that stamp frames on arrival."""
+def test_the_jitter_model_recovers_what_free_running_cost() -> None:
+    """The same session with clock offsets only: poses several times worse. And the same board path exposed
+    simultaneously by every camera (no timing error, no time model): the geometry's own limit, which the
+    frame-time model comes back to (this short session has 30 views two cameras share: its limit is not the
+    0.05 deg / 1 mm a few hundred views give)."""
     with_jitter = _medians(_solve(True, 1000.0 * JITTER_S))
     offsets_only = _medians(_solve(True, None))
-    print(f"\noffsets only: median rotation {offsets_only[0]:.3f} deg, translation {offsets_only[1]:.2f} mm")
-    assert offsets_only[1] > 2.0 * with_jitter[1], (offsets_only, with_jitter)
-    assert offsets_only[0] > 1.5 * with_jitter[0], (offsets_only, with_jitter)
+    intr, poses = ring_rig(4)
+    synced = unsynced_session(_target(), intr, poses, n_views=120, key_every_s=1.0, jitter_sigma_s=0.0,
+                              noise_px=NOISE_PX)  # fmt: skip
+    limit = _medians_of(solve(synced.session.observations, _target()), synced)
+    print(f"\noffsets only: {offsets_only[0]:.3f} deg, {offsets_only[1]:.2f} mm; with jitter: {with_jitter[0]:.3f} "
+          f"deg, {with_jitter[1]:.2f} mm; simultaneous exposures: {limit[0]:.3f} deg, {limit[1]:.2f} mm")  # fmt: skip
+    assert offsets_only[1] > 3.0 * with_jitter[1], (offsets_only, with_jitter)  # measured 12.0 vs 2.0 mm
+    assert offsets_only[0] > 1.3 * with_jitter[0], (offsets_only, with_jitter)  # measured 0.18 vs 0.12 deg
+    assert with_jitter[1] < 1.5 * limit[1] and with_jitter[0] < 1.5 * limit[0], (with_jitter, limit)
 
 
 def test_time_options_without_frame_times_say_what_to_do() -> None:
