@@ -15,9 +15,13 @@ held constant: the gauge), boards ``T_ref_board``; intrinsics ``[fx, fy, cx, cy,
 
 Unsynchronised cameras (``time_offsets``): when observations carry frame times, each camera gets one clock
 offset ``d_c`` (seconds; the reference camera's is 0), and the board of view v is seen by camera c at
-``tau = (frame_time - view_time) + d_c`` after the view's instant, moved by the view's velocity
-(``X' = Rot(tau w) X + tau u`` in the board frame, w and u from the neighbouring views' board poses, refreshed
-after every round). Webcams stamp frames on arrival, so a per-camera latency is common.
+``tau = (frame_time - view_time) + d_c`` after the view's instant, moved by the view's motion
+(``X' = Rot(tau w + tau^2/2 dw) X + tau u + tau^2/2 du`` in the board frame: velocities and their rates from a
+quadratic through the board poses of the views just before and after it in time, refreshed after every round;
+the rounds go on until the offsets settle). Webcams stamp frames on arrival, so a per-camera latency is common;
+``frame_jitter_s`` adds each frame's own correction ``j_cv`` to tau (arrival jitter), with a Gaussian prior
+residual ``j_cv / sigma``: only differences between cameras that share a view are observable, the prior
+keeps the rest at zero.
 
 Intrinsics priors (``priors``): a camera whose factory calibration is known gets a Gaussian prior residual
 ``(p - p0) / sigma`` per parameter, so a session with few views cannot drag it to an unphysical optimum.
@@ -134,9 +138,13 @@ class ViewCost(pyceres.CostFunction):  # type: ignore[misc]
         if self.dt_s is None or offset is None:
             return self.board_pts, None
         tau = self.dt_s + float(offset[0]) + (float(jitter[0]) if jitter is not None else 0.0)
-        w, u = self.w + tau * self.dw, self.u + tau * self.du  # rates at tau
-        rotated = self.board_pts @ rotvec_to_R(tau * (self.w + 0.5 * tau * self.dw)).T
-        return rotated + tau * (self.u + 0.5 * tau * self.du), np.cross(w, rotated) + u
+        theta = tau * (self.w + 0.5 * tau * self.dw)
+        rotated = self.board_pts @ rotvec_to_R(theta).T
+        # d/dtau R(theta) X = (J_l(theta) dtheta/dtau) x R(theta) X, with J_l(theta) = J_r(-theta)
+        omega = right_jacobian(-theta) @ (self.w + tau * self.dw)
+        return rotated + tau * (self.u + 0.5 * tau * self.du), np.cross(
+            omega, rotated
+        ) + self.u + tau * self.du
 
     def raw_errors(
         self, cam: F64, board: F64, intr_p: F64, offset: F64 | None = None, jitter: F64 | None = None

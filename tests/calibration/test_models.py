@@ -101,6 +101,43 @@ def test_view_cost_jacobians_with_robust_loss(model: str, loss: str) -> None:
     assert np.isclose(np.sum(r**2), rho.sum())
 
 
+def test_view_cost_time_jacobians() -> None:
+    """A frame with a time: the clock-offset and frame-jitter blocks' Jacobians against finite differences,
+    with the board moving, turning and accelerating."""
+    rng = np.random.default_rng(2)
+    intr = Intrinsics.from_params(
+        "pinhole-radtan", 1280, 800, [700, 705, 640, 400, *MODELS["pinhole-radtan"]]
+    )
+    board = np.c_[rng.uniform(0, 0.5, (20, 2)), np.zeros(20)]
+    cam = np.r_[0.1, -0.2, 0.3, 0.1, 0.05, 2.0]
+    pose = np.r_[0.3, 0.2, -0.1, -0.2, -0.1, 0.1]
+    cost = ViewCost(intr, board, np.zeros((20, 2)), "huber", 1.0, dt_s=0.02, jitter=True)
+    cost.w, cost.u, cost.dw, cost.du = (
+        np.r_[1.5, -0.7, 0.9],
+        np.r_[0.3, 0.2, -0.4],
+        np.r_[4.0, 2.0, -3.0],
+        np.r_[1.0, -2.0, 0.5],
+    )
+    params = [cam, pose, intr.params.copy(), np.r_[0.03], np.r_[-0.004]]
+    cost.pixels = -(cost.raw_errors(*params) + rng.normal(0, 1.0, (20, 2)))
+    n = 40
+    r = np.zeros(n)
+    jac: list[np.ndarray | None] = [None, None, None, np.zeros(n), np.zeros(n)]
+    assert cost.Evaluate(params, r, jac)
+    for b in (3, 4):
+        hi = [x.copy() for x in params]
+        lo = [x.copy() for x in params]
+        hi[b][0] += 1e-7
+        lo[b][0] -= 1e-7
+        rh, rl = np.zeros(n), np.zeros(n)
+        cost.Evaluate(hi, rh, None)
+        cost.Evaluate(lo, rl, None)
+        num = (rh - rl) / 2e-7
+        jb = jac[b]
+        assert jb is not None
+        np.testing.assert_allclose(jb, num, atol=1e-5 * max(1.0, np.abs(num).max()))
+
+
 def test_pose_vectors_round_trip() -> None:
     v = np.r_[0.4, -1.2, 2.0, 0.3, -0.2, 1.5]
     np.testing.assert_allclose(pose_to_vec(vec_to_pose(v)), v, atol=1e-12)
