@@ -29,6 +29,7 @@ import torch.nn.functional as F
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from capture.manifest import atomic_write_bytes
 from reconstruct.errors import ReconstructError
 from reconstruct.pifu.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from reconstruct.pifu.model import MultiViewPifu, PifuNetConfig
@@ -282,7 +283,9 @@ class Trainer:
 
         o = self.cfg.optim
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.json").write_text(json.dumps(self.cfg.model_dump(mode="json"), indent=2))
+        atomic_write_bytes(
+            self.out / "config.json", json.dumps(self.cfg.model_dump(mode="json"), indent=2).encode()
+        )
         self.model.train()
         taken = 0
         while self.epoch < o.epochs:
@@ -345,7 +348,7 @@ class Trainer:
             if self.val_set is not None and row["val_loss"] < self.best_val:
                 self.best_val = row["val_loss"]
                 self._checkpoint(self.out / BEST, row)
-            (self.out / "history.json").write_text(json.dumps(self.history, indent=2))
+            atomic_write_bytes(self.out / "history.json", json.dumps(self.history, indent=2).encode())
             if self.epoch == o.epochs or time.monotonic() - self._plotted > PLOT_EVERY_S:
                 plot_history(self.history, self.out / "curve.png")
                 self._plotted = time.monotonic()
