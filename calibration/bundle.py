@@ -319,7 +319,7 @@ def bundle_adjust(
     timed = opt.time_offsets and all(np.isfinite(o.time_s) for o in observations)
     view_time = _view_times(observations) if timed else {}
     offset_p = {c: np.zeros(1) for c in cam_p} if timed else {}
-    jittered = timed and opt.frame_jitter_s is not None
+    jitter_sigma = opt.frame_jitter_s if timed else None
     jitter_p: dict[tuple[str, int], F64] = {}
     problem = pyceres.Problem()
     costs: list[tuple[Observation, ViewCost]] = []
@@ -328,14 +328,14 @@ def bundle_adjust(
             continue
         dt = o.time_s - view_time[o.view] if timed else None
         cost = ViewCost(intrinsics[o.camera_id], board_points[(o.camera_id, o.view)], o.pixels, opt.loss,
-                        opt.loss_scale_px, dt, jitter=jittered)  # fmt: skip
+                        opt.loss_scale_px, dt, jitter=jitter_sigma is not None)  # fmt: skip
         blocks = [cam_p[o.camera_id], board_p[o.view], intr_p[o.camera_id]]
         if timed:
             blocks.append(offset_p[o.camera_id])
-        if jittered and opt.frame_jitter_s is not None:
+        if jitter_sigma is not None:
             jitter_p[(o.camera_id, o.view)] = j = np.zeros(1)
             blocks.append(j)
-            problem.add_residual_block(PriorCost(np.zeros(1), np.array([opt.frame_jitter_s])), None, [j])
+            problem.add_residual_block(PriorCost(np.zeros(1), np.array([jitter_sigma])), None, [j])
         problem.add_residual_block(cost, None, blocks)
         costs.append((o, cost))
     if not costs:
@@ -412,9 +412,7 @@ def bundle_adjust(
         moved = max((abs(float(p[0]) - last_offsets[c]) for c, p in offset_p.items()), default=0.0)
         last_offsets = {c: float(p[0]) for c, p in offset_p.items()}
         settled = new <= opt.settle_fraction * norms.size  # nothing (or a handful) left to reject
-        if settled and moved <= opt.offset_settle_s:
-            break
-        if rounds >= opt.max_rounds and (not timed or moved <= opt.offset_settle_s):
+        if moved <= opt.offset_settle_s and (settled or rounds >= opt.max_rounds):  # no offsets: moved = 0
             break
     errors: dict[tuple[str, int], F64] = {}
     inlier: dict[tuple[str, int], npt.NDArray[np.bool_]] = {}

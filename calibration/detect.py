@@ -85,7 +85,10 @@ def to_grey_u8(image: npt.ArrayLike) -> npt.NDArray[np.uint8]:
 
 
 def _edge_line_corners(
-    grey: npt.NDArray[np.uint8], quads: F64, depth_fraction: float, samples: int = 16
+    grey: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
+    quads: F64,
+    depth_fraction: float,
+    samples: int = 16,
 ) -> F64:
     """Tag corners (T, 4, 2) as intersections of lines fitted to each tag's four outer edges.
 
@@ -107,8 +110,8 @@ def _edge_line_corners(
     base = p0[:, :, None, :] + f[None, None, :, None] * (p1 - p0)[:, :, None, :]  # (T, 4, M, 2)
     pts = base[..., None, :] + s[..., None] * normal[:, :, None, None, :]  # (T, 4, M, K, 2)
     flat = pts.reshape(-1, 2)
-    profile = ndimage.map_coordinates(
-        grey.astype(np.float32), [flat[:, 1], flat[:, 0]], order=1, mode="nearest"
+    profile = ndimage.map_coordinates(  # a float32 image is used as it is (no copy)
+        grey.astype(np.float32, copy=False), [flat[:, 1], flat[:, 0]], order=1, mode="nearest"
     )
     # Moving inwards (the normal points into the tag), the paper-to-ink step is the first strong falling edge:
     # the neighbour tag across the gap rises, and the tag's own data bits only fall deeper inside.
@@ -214,7 +217,8 @@ class AprilGridDetector:
         """
         t = self.target
         first, cols = t.code_offset, t.tag_cols
-        refined = _edge_line_corners(grey, quads, self._reach_fraction)
+        grey_f = grey.astype(np.float32)  # once: every candidate samples it
+        refined = _edge_line_corners(grey_f, quads, self._reach_fraction)
         found = {int(i): q for i, q in zip(tag_ids.tolist(), refined, strict=True)}
         h, w = grey.shape
         for _round in range(8):
@@ -241,8 +245,8 @@ class AprilGridDetector:
                 x, y = guess[0, :, 0], guess[0, :, 1]
                 if edge < 8 or min(x.min(), y.min()) < 1.0 or x.max() > w - 2 or y.max() > h - 2:
                     continue  # too small to read, or (partly) outside the image
-                quad = _edge_line_corners(grey, guess, self._reach_fraction)[0]
-                if self._decodes_as(grey, quad, m):
+                quad = _edge_line_corners(grey_f, guess, self._reach_fraction)[0]
+                if self._decodes_as(grey_f, quad, m):
                     found[m] = quad
                     added += 1
             if added == 0:
@@ -250,7 +254,7 @@ class AprilGridDetector:
         ids = np.array(sorted(found), dtype=np.int64)
         return ids, np.stack([found[int(i)] for i in ids])
 
-    def _decodes_as(self, grey: npt.NDArray[np.uint8], quad: F64, tag_id: int) -> bool:
+    def _decodes_as(self, grey_f: npt.NDArray[np.float32], quad: F64, tag_id: int) -> bool:
         """Whether the tag whose corners (aruco's order) are ``quad`` reads as ``tag_id``, upright."""
         d = aruco_dictionary(self.target.dictionary)
         b = self.target.border_bits
@@ -261,7 +265,7 @@ class AprilGridDetector:
         g = (np.arange(n)[:, None] + sub[None, :]).ravel()
         xx, yy = np.meshgrid(g, g)
         at = cv2.perspectiveTransform(np.stack([xx, yy], axis=-1).reshape(1, -1, 2).astype(np.float64), H)[0]
-        vals = ndimage.map_coordinates(grey.astype(np.float32), [at[:, 1], at[:, 0]], order=1, mode="nearest")
+        vals = ndimage.map_coordinates(grey_f, [at[:, 1], at[:, 0]], order=1, mode="nearest")
         cells = vals.reshape(n, 3, n, 3).mean(axis=(1, 3))
         lo, hi = np.percentile(cells, [5, 95])
         if hi - lo < 20:  # no contrast: no tag

@@ -80,6 +80,11 @@ class ObservationSet:
             list(self.camera_ids), dict(self.image_sizes), [o for o in self.observations if keep(o)]
         )
 
+    def with_times(self, times: dict[tuple[str, int], float]) -> ObservationSet:
+        """The same observations, each with its frame time from ``times`` ((camera, view) -> s; NaN if absent)."""
+        timed = [replace(o, time_s=times.get((o.camera_id, o.view), float("nan"))) for o in self.observations]
+        return ObservationSet(list(self.camera_ids), dict(self.image_sizes), timed)
+
     def to_json(self) -> dict[str, object]:
         return {
             "format_version": 1,
@@ -310,8 +315,4 @@ def from_folder(
     )
     obs = detect_views(target, frames, min_corners=min_corners)
     times = read_frame_times(table_path) if table_path is not None else {}
-    if times:
-        obs.observations = [
-            replace(o, time_s=times.get((o.camera_id, o.view), float("nan"))) for o in obs.observations
-        ]
-    return obs
+    return obs.with_times(times) if times else obs

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Iterator
-from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -51,13 +50,9 @@ class TakeInput:
         self._depth_views = depth_views
         self._kept: dict[str, int] = {}
         self._times: dict[tuple[str, int], float] = {}  # each frame's rig time (s): --time-offsets
-        obs = detect_views(
+        self.obs = detect_views(
             target, self._frames(every), camera_ids=self.take.camera_ids, on_detection=self._keep_depth
-        )
-        timed = [
-            replace(o, time_s=self._times.get((o.camera_id, o.view), float("nan"))) for o in obs.observations
-        ]
-        self.obs = replace(obs, observations=timed)
+        ).with_times(self._times)
 
     def _keep_depth(self, view: int, camera_id: str, n_corners: int) -> None:
         depth, self._last_depth = self._last_depth, None
