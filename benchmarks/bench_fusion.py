@@ -5,7 +5,9 @@ default depth noise, 640x400 aligned depth) and voxel size (4, 6, 10 mm), in one
 
 - ``tsdf``: reconstruct.fusion.TSDFFusion with the default parameters (free-space carving, closing of unseen
   surface) - the full per-frame pipeline: undistort + clean depth, integrate, marching cubes, small components;
-- ``tsdf_plain``: the same without carving/closing (each camera integrates only its own blocks);
+- ``tsdf_nearest``: the defaults but the depth integrated at its own resolution (``depth_upsample=1``: each
+  voxel reads its nearest pixel's depth, the rounding the default 2x upsampling removes);
+- ``tsdf_plain``: the defaults without carving/closing (each camera integrates only its own blocks);
 - ``legacy``: the baseline, Open3D's legacy ``UniformTSDFVolume`` (a dense cube of 1.9 m around the subject;
   the legacy ScalableTSDFVolume returns empty volumes in this Open3D), fed the same cleaned depth and colour;
   it times integration + marching cubes only, so compare it with ``*_integrate_mesh_ms`` of ours. Skipped at
@@ -114,6 +116,7 @@ def _rig_figures(subject: Path, empty: Path, repeats: int) -> dict[str, Any]:
         row: dict[str, Any] = {}
         for name, extra in (
             ("tsdf", {}),
+            ("tsdf_nearest", {"depth_upsample": 1}),
             ("tsdf_plain", {"carve_free_space": False, "fill_unobserved": False}),
         ):
             fusion = TSDFFusion(cams, TSDFParams(voxel_size_m=vox_mm / 1000.0, **extra), volume, background)
@@ -172,5 +175,5 @@ def run(repeats: int = 5) -> dict[str, Any]:
             result[rig_name] = _rig_figures(subject, empty, repeats)
     result["load_average_end"] = os.getloadavg()
     four = result["sim-4cam"]["6mm"]
-    result["goal_4cam_6mm_le_100ms"] = {"tsdf_ms": four["tsdf_ms"], "tsdf_plain_ms": four["tsdf_plain_ms"]}
+    result["goal_4cam_6mm_le_100ms"] = {k: four[k] for k in ("tsdf_ms", "tsdf_nearest_ms", "tsdf_plain_ms")}
     return result

@@ -61,6 +61,21 @@ class TSDFParams(BaseModel):
         description="drop pixels whose 3x3 depth range exceeds this share of their depth (flying pixels at "
         "depth edges); 0 = off (the background and volume cuts already remove most flying pixels)",
     )
+    depth_upsample: int = Field(
+        2,
+        ge=1,
+        le=4,
+        description="integrate depth upsampled this many times per axis (bilinear on smooth surfaces, "
+        "nearest at edges): Open3D reads the nearest pixel's depth for each voxel, and at 1 that rounding "
+        "is a systematic error of a few mm on slanted surfaces; 1 = off",
+    )
+    upsample_jump_rel: float = Field(
+        0.03,
+        gt=0.0,
+        le=1.0,
+        description="depth upsampling interpolates only where the 3x3 neighbourhood's depth range is "
+        "within this share of the depth (elsewhere the nearest pixel: no new flying pixels)",
+    )
     bilateral_px: int = Field(5, ge=0, le=15, description="bilateral depth filter window (0 = off)")
     bilateral_sigma_mm: float = Field(30.0, gt=0.0, description="bilateral filter range sigma, mm")
     bilateral_sigma_px: float = Field(2.0, gt=0.0, description="bilateral filter spatial sigma, pixels")
@@ -116,9 +131,47 @@ class _CameraPrep:
     camera: FusionCamera
     undistort: DepthUndistorter
     K: o3c.Tensor  # K of the undistorted pinhole image (undistort.K)
+    K_up: o3c.Tensor  # K of that image upsampled ``depth_upsample`` times (integration)
     T_cam_world: o3c.Tensor  # extrinsic (world -> camera)
     R_world_cam: F32
     t_world_cam: F32
+
+
+@dataclass(frozen=True, slots=True)
+class _Prepared:
+    cam: _CameraPrep
+    depth: U16  # cleaned, on the undistorted canvas
+    depth_up: U16  # the same upsampled depth_upsample times (what is integrated)
+    colour: U8 | None
+
+
+def upsampled_K(K: F64, factor: int) -> F64:
+    """K of an image resized ``factor`` times per axis (pixel centres at integers, as cv2.resize maps them)."""
+    out = np.array(K, dtype=np.float64)
+    out[:2, :2] *= factor
+    out[:2, 2] = factor * out[:2, 2] + (factor - 1) / 2.0
+    return out
+
+
+def upsample_depth(depth: U16, factor: int, far_mm: int, jump_rel: float) -> U16:
+    """Cleaned depth (0 = none, ``far_mm`` = known empty) resized ``factor`` times: bilinear where a pixel's
+    whole 3x3 neighbourhood is surface with a depth range within ``jump_rel`` of its depth, nearest elsewhere
+    (edges, holes and empty pixels keep their values: interpolation makes no flying pixels)."""
+    if factor == 1:
+        return depth
+    h, w = depth.shape
+    size = (factor * w, factor * h)
+    d = depth.astype(np.float32)
+    surface = (depth > 0) & (depth < far_mm)
+    k3 = np.ones((3, 3), np.uint8)
+    hi = cv2.dilate(np.where(surface, d, np.float32(0.0)), k3)
+    lo = cv2.erode(np.where(surface, d, np.float32(np.inf)), k3)
+    smooth = (cv2.erode(surface.view(np.uint8), k3) > 0) & (hi - lo <= np.float32(jump_rel) * d)
+    out = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+    lin = cv2.resize(d, size, interpolation=cv2.INTER_LINEAR)
+    where = cv2.resize(smooth.view(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    out[where] = np.round(lin[where]).astype(np.uint16)
+    return np.asarray(out, dtype=np.uint16)
 
 
 class TSDFFusion:
@@ -144,6 +197,7 @@ class TSDFFusion:
                 cam,
                 undistort,
                 tensor(undistort.K),
+                tensor(upsampled_K(undistort.K, self.params.depth_upsample)),
                 tensor(np.linalg.inv(T)),
                 T[:3, :3].astype(np.float32),
                 T[:3, 3].astype(np.float32),
@@ -172,14 +226,16 @@ class TSDFFusion:
             block_count=int(block_count),
         )
 
-    def _prepare_one(self, job: tuple[_CameraPrep, Frame]) -> tuple[_CameraPrep, U16, U8 | None]:
+    def _prepare_one(self, job: tuple[_CameraPrep, Frame]) -> _Prepared:
         cp, frame = job
         assert frame.depth_mm is not None
         depth = self.clean_depth(cp.camera.camera_id, frame.depth_mm)
         colour = None
         if self.params.colour and frame.colour_bgr is not None:
             colour = cp.undistort.colour(frame.colour_bgr)
-        return cp, depth, colour
+        p = self.params
+        up = upsample_depth(depth, p.depth_upsample, self.far_mm, p.upsample_jump_rel)
+        return _Prepared(cp, depth, up, colour)
 
     def close(self) -> None:
         self._threads.shutdown(wait=False)
@@ -253,12 +309,14 @@ class TSDFFusion:
         far_limit = (self.far_mm + 1) / 1000.0
         images = []
         coords = []
-        for cp, depth, colour in inputs:
-            dimg = o3d.t.geometry.Image(tensor(depth))
-            cimg = None if colour is None else o3d.t.geometry.Image(tensor(colour))
+        for prep in inputs:
+            cp = prep.cam
+            # blocks from the depth at its own resolution (the same geometry, a quarter of the pixels)
             bc = self._probe.compute_unique_block_coordinates(
-                dimg, cp.K, cp.T_cam_world, 1000.0, p.depth_max_m, trunc
+                o3d.t.geometry.Image(tensor(prep.depth)), cp.K, cp.T_cam_world, 1000.0, p.depth_max_m, trunc
             )
+            dimg = o3d.t.geometry.Image(tensor(prep.depth_up))
+            cimg = None if prep.colour is None else o3d.t.geometry.Image(tensor(prep.colour))
             images.append((cp, dimg, cimg, bc))
             coords.append(bc.numpy())
         union = np.unique(np.concatenate(coords, axis=0), axis=0) if coords else np.zeros((0, 3), np.int32)
@@ -270,9 +328,9 @@ class TSDFFusion:
             blocks = union_t if p.carve_free_space else bc
             depth_max = far_limit if p.carve_free_space else p.depth_max_m
             if use_colour and cimg is not None:
-                grid.integrate(blocks, dimg, cimg, cp.K, cp.K, cp.T_cam_world, 1000.0, depth_max, trunc)
+                grid.integrate(blocks, dimg, cimg, cp.K_up, cp.K, cp.T_cam_world, 1000.0, depth_max, trunc)
             else:
-                grid.integrate(blocks, dimg, cp.K, cp.T_cam_world, 1000.0, depth_max, trunc)
+                grid.integrate(blocks, dimg, cp.K_up, cp.T_cam_world, 1000.0, depth_max, trunc)
         if p.fill_unobserved and n_blocks:
             _fill_unobserved(grid, p.weight_threshold)
         t2 = time.perf_counter()
@@ -298,9 +356,10 @@ class TSDFFusion:
         log.debug("fused %d cameras: %s", len(inputs), stats)
         return FusionResult(mesh, points, rgb, timings, stats)
 
-    def _points(self, inputs: list[tuple[_CameraPrep, U16, U8 | None]]) -> tuple[F64, U8 | None]:
+    def _points(self, inputs: list[_Prepared]) -> tuple[F64, U8 | None]:
         pts, cols = [], []
-        for cp, depth, colour in inputs:
+        for prep in inputs:
+            cp, depth, colour = prep.cam, prep.depth, prep.colour
             rows, cc = np.nonzero((depth > 0) & (depth < self.far_mm))
             z = depth[rows, cc].astype(np.float64) * 1e-3
             pc = np.stack([cp.undistort.ray_x[rows, cc] * z, cp.undistort.ray_y[rows, cc] * z, z], axis=1)

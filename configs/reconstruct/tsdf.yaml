@@ -6,6 +6,7 @@ mesh_format: ply
 params:
   voxel_size_m: 0.006
   trunc_voxels: 4.0
+  depth_upsample: 2
   weight_threshold: 0.5
   carve_free_space: true
   fill_unobserved: true

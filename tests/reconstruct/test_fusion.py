@@ -12,7 +12,7 @@ from capture.reader import Take
 from reconstruct.background import BackgroundModel, build_background
 from reconstruct.cameras import FusionCamera, load_cameras
 from reconstruct.evaluation import gt_mesh_path
-from reconstruct.fusion import FusionResult, TSDFFusion, TSDFParams
+from reconstruct.fusion import FusionResult, TSDFFusion, TSDFParams, upsample_depth, upsampled_K
 from reconstruct.meshdata import read_mesh
 from reconstruct.metrics import evaluate
 from reconstruct.volume import CaptureVolume, volume_from_rig_config
@@ -60,17 +60,58 @@ def default_metrics(rig: Rig, default_result: FusionResult) -> dict[str, Any]:
 
 
 def test_accuracy_against_ground_truth(default_metrics: dict[str, Any]) -> None:
-    """Measured here: accuracy ~0.33 cm, completeness ~0.47 cm, Chamfer ~0.40 cm, F@1cm ~0.93 (precision ~0.98,
+    """Measured here: accuracy ~0.29 cm, completeness ~0.46 cm, Chamfer ~0.38 cm, F@1cm ~0.94 (precision ~0.99,
     recall ~0.89). The issue's goal (Chamfer <= 0.3 cm, F@1cm >= 0.95) is not reached: ~11 % of the true surface
     (top of head and shoulders, soles, inner limbs) is seen by no camera of this rig (docs/reconstruction.md)."""
     m = default_metrics
-    assert m["accuracy_cm"] < 0.4
-    assert m["chamfer_cm"] < 0.5
+    assert m["accuracy_cm"] < 0.35
+    assert m["chamfer_cm"] < 0.45
     assert m["precision@1cm"] > 0.96
     assert m["fscore@1cm"] > 0.9
     assert m["fscore@2cm"] > 0.95
     assert m["completeness@1cm"] > 0.85
     assert m["normal_consistency"] > 0.7
+
+
+def test_depth_upsampling_removes_nearest_pixel_rounding(rig: Rig, default_metrics: dict[str, Any]) -> None:
+    """Open3D reads each voxel's nearest pixel: at the depth's own resolution that rounding is a systematic error
+    on slanted surfaces. Measured here: accuracy 0.33 -> 0.29 cm, Chamfer 0.40 -> 0.38 cm with 2x upsampling."""
+    assert TSDFParams().depth_upsample == 2
+    nearest = evaluate(rig.fuse(depth_upsample=1).mesh, rig.truth, n_samples=50_000)
+    assert default_metrics["accuracy_cm"] < nearest["accuracy_cm"] - 0.02
+    assert default_metrics["chamfer_cm"] < nearest["chamfer_cm"] - 0.01
+
+
+def test_upsample_depth_interpolates_surfaces_only() -> None:
+    """Bilinear on a smooth slanted surface (values where the upsampled K puts them), nearest at a depth step,
+    at holes (0) and at known-empty pixels (far): no depth between two surfaces is made up."""
+    far = 8500
+    v, u = np.mgrid[0:40, 0:60].astype(np.float64)
+    ramp = 2000.0 + 10.0 * u + 4.0 * v  # a plane seen obliquely, mm
+    depth = np.round(ramp).astype(np.uint16)
+    depth[:, 40:] = 1200  # a nearer surface: a 400+ mm step
+    depth[5, 5] = 0  # a hole
+    depth[30:, :10] = far  # known empty
+    up = upsample_depth(depth, 2, far, 0.03)
+    assert up.shape == (80, 120)
+    K = np.array([[500.0, 0.0, 30.0], [0.0, 500.0, 20.0], [0.0, 0.0, 1.0]])
+    K2 = upsampled_K(K, 2)
+    # a ray through original pixel (u, v) goes through upsampled pixel (2u + 0.5, 2v + 0.5)
+    np.testing.assert_allclose(K2[:2, :2], 2 * K[:2, :2])
+    np.testing.assert_allclose(K2[:2, 2], 2 * K[:2, 2] + 0.5)
+    # interior of the plane: the plane at the upsampled pixel centres (rounded to mm)
+    uu, vv = np.meshgrid(np.arange(120), np.arange(80))
+    expect = 2000.0 + 10.0 * (uu - 0.5) / 2.0 + 4.0 * (vv - 0.5) / 2.0
+    inner = (uu >= 20) & (uu < 70) & (vv >= 16) & (vv < 56)
+    assert np.abs(up[inner].astype(np.float64) - expect[inner]).max() <= 1.0
+    # around the step only the two surfaces' own values
+    band = up[:, 76:84]
+    assert np.all((band == 1200) | (band >= 2300))
+    assert not np.any((up > 1200) & (up < 2000))
+    # hole and empty pixels stay what they were, as 2x2 blocks
+    assert np.all(up[10:12, 10:12] == 0)
+    assert np.all(up[60:, :20] == far)
+    assert upsample_depth(depth, 1, far, 0.03) is depth
 
 
 def test_mesh_is_the_subject_inside_the_capture_volume(rig: Rig, default_result: FusionResult) -> None:
