@@ -20,10 +20,12 @@ import numpy.typing as npt
 import open3d as o3d
 import open3d.core as o3c
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
 
 from capture.records import Frame
 from reconstruct.background import BackgroundModel
 from reconstruct.cameras import FusionCamera
+from reconstruct.depthfilter import quadric_smooth
 from reconstruct.errors import ReconstructError
 from reconstruct.meshdata import MeshData, tensor
 from reconstruct.undistort import DepthUndistorter
@@ -79,6 +81,15 @@ class TSDFParams(BaseModel):
     bilateral_px: int = Field(5, ge=0, le=15, description="bilateral depth filter window (0 = off)")
     bilateral_sigma_mm: float = Field(30.0, gt=0.0, description="bilateral filter range sigma, mm")
     bilateral_sigma_px: float = Field(2.0, gt=0.0, description="bilateral filter spatial sigma, pixels")
+    quadric_radius_px: int = Field(
+        0,
+        ge=0,
+        le=15,
+        description="local quadric fit over a (2r+1)^2 window replaces the bilateral value away from depth "
+        "edges (reconstruct/depthfilter.py: wide-window denoising without pulling curved surfaces flat); "
+        "0 = bilateral only",
+    )
+    quadric_sigma_px: float = Field(4.0, gt=0.5, le=10.0, description="Gaussian window weight sigma, pixels")
     background_margin_mm: float = Field(
         30.0, ge=0.0, description="a pixel within this of the background depth (or behind it) is background"
     )
@@ -87,20 +98,28 @@ class TSDFParams(BaseModel):
     )
     carve_free_space: bool = Field(
         True,
-        description="pixels cut as background or outside the volume are known empty: every camera integrates "
-        "into every active block, so rays through empty space mark voxels free (costs integration time)",
+        description="pixels cut as background or outside the volume are known empty: in a first pass every "
+        "camera integrates them into every active block; voxels no surface observation reaches then count as "
+        "free where a camera saw through them (free space never overrides a surface another camera sees)",
+    )
+    carve_holes_px: int = Field(
+        3,
+        ge=0,
+        le=10,
+        description="pixels without depth this close to an empty pixel carve too: stereo drops the pixels "
+        "along depth edges, and without this a narrow gap (arm and torso, the legs) is never seen empty",
     )
     carve_margin_px: int = Field(
         0,
         ge=0,
         le=20,
-        description="only pixels this far from any non-empty pixel carve: > 0 trades completeness (closing "
-        "follows the silhouettes) for accuracy (no erosion at silhouettes)",
+        description="only pixels this far from any non-empty pixel carve: > 0 carves less near silhouettes "
+        "(the closing then fills more)",
     )
     fill_unobserved: bool = Field(
         True,
-        description="voxels no camera observed (inside the body, hidden from every camera) count as inside, "
-        "so the mesh closes over unseen surface (top of the head, soles) along the carved hull",
+        description="with carving: voxels of active blocks no camera observed (inside the body, hidden from "
+        "every camera) count as inside, so the mesh closes over unseen surface along the carved hull",
     )
     colour: bool = Field(True, description="fuse vertex colours from the colour images")
     min_component_triangles: int = Field(
@@ -140,9 +159,15 @@ class _CameraPrep:
 @dataclass(frozen=True, slots=True)
 class _Prepared:
     cam: _CameraPrep
-    depth: U16  # cleaned, on the undistorted canvas
-    depth_up: U16  # the same upsampled depth_upsample times (what is integrated)
+    depth: U16  # cleaned, on the undistorted canvas (block selection, point clouds)
+    surface_up: U16  # its surface pixels upsampled depth_upsample times (integrated)
+    carve_up: U16 | None  # with carve_free_space: its empty pixels (far_mm) upsampled, the rest 0
     colour: U8 | None
+
+
+def _image(a: npt.NDArray[Any]) -> o3d.t.geometry.Image:
+    """An Open3D image sharing the memory of a contiguous array (the caller keeps the array alive)."""
+    return o3d.t.geometry.Image(o3c.Tensor.from_numpy(np.ascontiguousarray(a)))
 
 
 def upsampled_K(K: F64, factor: int) -> F64:
@@ -160,18 +185,26 @@ def upsample_depth(depth: U16, factor: int, far_mm: int, jump_rel: float) -> U16
     if factor == 1:
         return depth
     h, w = depth.shape
-    size = (factor * w, factor * h)
+    out = np.asarray(cv2.resize(depth, (factor * w, factor * h), interpolation=cv2.INTER_NEAREST), np.uint16)
     d = depth.astype(np.float32)
     surface = (depth > 0) & (depth < far_mm)
     k3 = np.ones((3, 3), np.uint8)
     hi = cv2.dilate(np.where(surface, d, np.float32(0.0)), k3)
     lo = cv2.erode(np.where(surface, d, np.float32(np.inf)), k3)
     smooth = (cv2.erode(surface.view(np.uint8), k3) > 0) & (hi - lo <= np.float32(jump_rel) * d)
-    out = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
-    lin = cv2.resize(d, size, interpolation=cv2.INTER_LINEAR)
-    where = cv2.resize(smooth.view(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-    out[where] = np.round(lin[where]).astype(np.uint16)
-    return np.asarray(out, dtype=np.uint16)
+    rows = np.flatnonzero(smooth.any(axis=1))
+    cols = np.flatnonzero(smooth.any(axis=0))
+    if rows.size == 0:
+        return out
+    # only the box around the smooth pixels (and the neighbours their interpolation reads) is resampled
+    r0, r1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, h)
+    c0, c1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, w)
+    size = (factor * (c1 - c0), factor * (r1 - r0))
+    lin = cv2.resize(d[r0:r1, c0:c1], size, interpolation=cv2.INTER_LINEAR)
+    where = cv2.resize(smooth[r0:r1, c0:c1].view(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    box = out[factor * r0 : factor * r1, factor * c0 : factor * c1]
+    np.copyto(box, (lin + np.float32(0.5)).astype(np.uint16), where=where)
+    return out
 
 
 class TSDFFusion:
@@ -204,6 +237,12 @@ class TSDFFusion:
             )
         # computes block coordinates only (its own hash map stays empty)
         self._probe = self._new_grid(16)
+        # closing fills down to the floor (z = 0) even where the depth is cut higher (the floor cut): feet stand on it
+        self._fill_bounds = (
+            None if volume is None else volume.model_copy(update={"z_min_m": min(volume.z_min_m, 0.0)})
+        )
+        self._grid: o3d.t.geometry.VoxelBlockGrid | None = None  # reused from frame to frame (_grid_for)
+        self._grid_capacity = 0
         # per-camera preparation in threads: OpenCV and NumPy release the GIL on whole images
         self._threads = ThreadPoolExecutor(max_workers=min(4, len(cameras)), thread_name_prefix="tsdf-prep")
 
@@ -226,6 +265,29 @@ class TSDFFusion:
             block_count=int(block_count),
         )
 
+    def _grid_for(self, union: npt.NDArray[np.int32]) -> o3d.t.geometry.VoxelBlockGrid:
+        """The frame's grid with exactly the ``union`` blocks active and zeroed: one grid is kept and reused
+        (allocating one costs ~30 ms a frame); its hash map stays under half full (a nearly full Open3D hash
+        map is several times slower)."""
+        need = max(64, 2 * int(union.shape[0]) + 64)
+        if self._grid is None or self._grid_capacity < need:
+            self._grid_capacity = need + need // 2
+            self._grid = self._new_grid(self._grid_capacity)
+        else:
+            hashmap = self._grid.hashmap()
+            active = hashmap.active_buf_indices().numpy().astype(np.int64)
+            if active.size:
+                hashmap.erase(
+                    o3c.Tensor.from_numpy(np.ascontiguousarray(hashmap.key_tensor().numpy()[active]))
+                )
+        grid = self._grid
+        if union.shape[0]:
+            buf, _ = grid.hashmap().activate(o3c.Tensor.from_numpy(np.ascontiguousarray(union)))
+            idx = buf.numpy().astype(np.int64)
+            for name in ("tsdf", "weight", "color"):
+                grid.attribute(name).numpy()[idx] = 0.0
+        return grid
+
     def _prepare_one(self, job: tuple[_CameraPrep, Frame]) -> _Prepared:
         cp, frame = job
         assert frame.depth_mm is not None
@@ -235,7 +297,13 @@ class TSDFFusion:
             colour = cp.undistort.colour(frame.colour_bgr)
         p = self.params
         up = upsample_depth(depth, p.depth_upsample, self.far_mm, p.upsample_jump_rel)
-        return _Prepared(cp, depth, up, colour)
+        if not p.carve_free_space:
+            return _Prepared(cp, depth, up, None, colour)
+        far = np.uint16(self.far_mm)
+        is_far = up == far
+        return _Prepared(
+            cp, depth, np.where(is_far, np.uint16(0), up), np.where(is_far, far, np.uint16(0)), colour
+        )
 
     def close(self) -> None:
         self._threads.shutdown(wait=False)
@@ -276,12 +344,23 @@ class TSDFFusion:
             near = cv2.erode(np.where(valid, df, np.float32(1e6)), kernel)
             valid &= (far - near) <= np.float32(p.edge_jump_rel) * df
         if p.bilateral_px > 0:
-            df = np.asarray(
+            smooth = np.asarray(
                 cv2.bilateralFilter(df, p.bilateral_px, p.bilateral_sigma_mm, p.bilateral_sigma_px),
                 np.float32,
             )
+        else:
+            smooth = df
+        if p.quadric_radius_px > 0:
+            smooth, _ = quadric_smooth(
+                df, valid, smooth, radius_px=p.quadric_radius_px, sigma_px=p.quadric_sigma_px
+            )
+        df = smooth
         result = np.where(valid, np.round(df), 0).astype(np.uint16)
         if p.carve_free_space:
+            if p.carve_holes_px > 0:  # depth-edge dropouts beside empty pixels: most look at empty space
+                k = 2 * p.carve_holes_px + 1
+                near = cv2.dilate(empty.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+                empty |= near & (result == 0)
             if p.carve_margin_px > 0:  # keep carving rays off the silhouette: they would erode the surface
                 k = 2 * p.carve_margin_px + 1
                 empty = cv2.erode(empty.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
@@ -305,34 +384,43 @@ class TSDFFusion:
             )
         t1 = time.perf_counter()
         trunc = p.trunc_voxels
-        # integration sees the 'empty' pixels (far_mm), block selection (depth_max_m) does not
-        far_limit = (self.far_mm + 1) / 1000.0
-        images = []
-        coords = []
-        for prep in inputs:
-            cp = prep.cam
-            # blocks from the depth at its own resolution (the same geometry, a quarter of the pixels)
-            bc = self._probe.compute_unique_block_coordinates(
-                o3d.t.geometry.Image(tensor(prep.depth)), cp.K, cp.T_cam_world, 1000.0, p.depth_max_m, trunc
+        # blocks from the depth at its own resolution (the same geometry, a quarter of the pixels); 'empty'
+        # pixels (far_mm) lie beyond depth_max_m, so they select no blocks
+        block_sets = [
+            self._probe.compute_unique_block_coordinates(
+                _image(prep.depth), prep.cam.K, prep.cam.T_cam_world, 1000.0, p.depth_max_m, trunc
             )
-            dimg = o3d.t.geometry.Image(tensor(prep.depth_up))
-            cimg = None if prep.colour is None else o3d.t.geometry.Image(tensor(prep.colour))
-            images.append((cp, dimg, cimg, bc))
-            coords.append(bc.numpy())
-        union = np.unique(np.concatenate(coords, axis=0), axis=0) if coords else np.zeros((0, 3), np.int32)
+            for prep in inputs
+        ]
+        coords = [b.numpy() for b in block_sets]
+        union = np.unique(np.concatenate(coords, axis=0), axis=0)
         n_blocks = int(union.shape[0])
-        grid = self._new_grid(max(64, 2 * n_blocks + 64))
-        union_t = tensor(union)
-        use_colour = all(c is not None for _, _, c, _ in images)
-        for cp, dimg, cimg, bc in images:
-            blocks = union_t if p.carve_free_space else bc
-            depth_max = far_limit if p.carve_free_space else p.depth_max_m
-            if use_colour and cimg is not None:
-                grid.integrate(blocks, dimg, cimg, cp.K_up, cp.K, cp.T_cam_world, 1000.0, depth_max, trunc)
+        grid = self._grid_for(union)
+        use_colour = all(prep.colour is not None for prep in inputs)
+        carved = None
+        if p.carve_free_space and n_blocks:
+            union_t = o3c.Tensor.from_numpy(union)
+            far_limit = (self.far_mm + 1) / 1000.0
+            for prep in inputs:
+                assert prep.carve_up is not None
+                cp = prep.cam
+                grid.integrate(
+                    union_t, _image(prep.carve_up), cp.K_up, cp.T_cam_world, 1000.0, far_limit, trunc
+                )
+            carved = _take_weights(grid)  # (active buffer indices, voxels seen empty)
+        for prep, blocks in zip(inputs, block_sets, strict=True):
+            cp = prep.cam
+            dimg = _image(prep.surface_up)
+            if use_colour:
+                assert prep.colour is not None
+                cimg = _image(prep.colour)
+                grid.integrate(
+                    blocks, dimg, cimg, cp.K_up, cp.K, cp.T_cam_world, 1000.0, p.depth_max_m, trunc
+                )
             else:
-                grid.integrate(blocks, dimg, cp.K_up, cp.T_cam_world, 1000.0, depth_max, trunc)
-        if p.fill_unobserved and n_blocks:
-            _fill_unobserved(grid, p.weight_threshold)
+                grid.integrate(blocks, dimg, cp.K_up, cp.T_cam_world, 1000.0, p.depth_max_m, trunc)
+        if carved is not None:
+            _close(grid, *carved, p.weight_threshold, p.fill_unobserved, self._fill_bounds, p.voxel_size_m)
         t2 = time.perf_counter()
         mesh = _mesh_from_grid(grid, p.weight_threshold, use_colour)
         t3 = time.perf_counter()
@@ -372,19 +460,66 @@ class TSDFFusion:
         return points, rgb
 
 
-def _fill_unobserved(grid: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float) -> None:
-    """Voxels of active blocks that no camera observed become 'inside' (tsdf -1) with just enough weight for
-    marching cubes, so the surface closes where the free space carved by the cameras ends."""
+CLOSED_COLOUR = (
+    -1000.0
+)  # colour of voxels the closing decided: marks the vertices next to them (_mesh_from_grid)
+
+
+def _take_weights(grid: o3d.t.geometry.VoxelBlockGrid) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """The active blocks' buffer indices and which of their voxels got weight; resets their tsdf and weight.
+    (The order of ``active_buf_indices`` may change from call to call under parallel hash map code: the mask
+    is only meaningful with the indices returned with it.)"""
     active = grid.hashmap().active_buf_indices().numpy().astype(np.int64)
     weight = grid.attribute("weight").numpy()  # (capacity, r, r, r, 1), shares memory with the grid
+    seen: npt.NDArray[np.bool_] = np.asarray(weight[active] > 0)
+    weight[active] = 0.0
+    grid.attribute("tsdf").numpy()[active] = 0.0
+    return active, seen
+
+
+def _close(
+    grid: o3d.t.geometry.VoxelBlockGrid,
+    active: npt.NDArray[np.int64],
+    carved: npt.NDArray[np.bool_],
+    weight_threshold: float,
+    fill: bool,
+    volume: CaptureVolume | None,
+    voxel_size_m: float,
+) -> None:
+    """After the surface pass: voxels no surface observation reached are free (tsdf +1) where a camera saw
+    through them (``carved``), and with ``fill`` inside (tsdf -1) where none did and they lie in ``volume``
+    (the capture volume down to the floor), so marching cubes closes the surface along the carved hull. Their weight is
+    one above the threshold (marching cubes skips voxels whose weight is not above it)."""
+    hashmap = grid.hashmap()
+    weight = grid.attribute("weight").numpy()  # (capacity, r, r, r, 1): voxel x fastest, then y, z
     tsdf = grid.attribute("tsdf").numpy()
     w = weight[active]
-    unseen = w == 0
     t = tsdf[active]
-    t[unseen] = -1.0
-    w[unseen] = weight_threshold
+    unseen = w == 0
+    free = unseen & carved
+    if fill:
+        inside = unseen & ~carved
+        if volume is not None and inside.any():
+            a, iz, iy, ix, _ = np.nonzero(inside)
+            r = w.shape[1]
+            keys = hashmap.key_tensor().numpy()[active[a]].astype(np.float64)
+            centres = (keys * r + np.stack([ix, iy, iz], axis=1)) * voxel_size_m
+            out = ~volume.contains(centres)
+            inside[a[out], iz[out], iy[out], ix[out], 0] = False
+            free[a[out], iz[out], iy[out], ix[out], 0] = True
+        t[inside] = -1.0
+        w[inside] = weight_threshold + 1.0
+        closed = free | inside
+    else:
+        closed = free
+    t[free] = 1.0
+    w[free] = weight_threshold + 1.0
     tsdf[active] = t
     weight[active] = w
+    colour = grid.attribute("color").numpy()  # (capacity, r, r, r, 3)
+    c = colour[active]
+    c[closed[..., 0]] = CLOSED_COLOUR
+    colour[active] = c
 
 
 def _mesh_from_grid(grid: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float, colour: bool) -> MeshData:
@@ -397,5 +532,18 @@ def _mesh_from_grid(grid: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float
     t = tm.triangle.indices.numpy().astype(np.int32)
     colours = None
     if colour and "colors" in tm.vertex:
-        colours = np.clip(np.round(tm.vertex.colors.numpy() * 255.0), 0, 255).astype(np.uint8)
+        raw = tm.vertex.colors.numpy()
+        colours = np.clip(np.round(raw * 255.0), 0, 255).astype(np.uint8)
+        # vertices next to voxels only the closing decided carry the sentinel: they take the colour of the
+        # nearest vertex a camera saw
+        unseen = (raw < -1e-3).any(axis=1)
+        if unseen.any():
+            seen = np.flatnonzero(~unseen)
+            if seen.size:
+                # in coordinate order: marching cubes' vertex order varies with threads, ties must not
+                seen = seen[np.lexsort((v[seen, 2], v[seen, 1], v[seen, 0]))]
+                _, nearest = cKDTree(v[seen]).query(v[unseen])
+                colours[unseen] = colours[seen[nearest]]
+            else:
+                colours[unseen] = 128
     return MeshData(v, t, colours)

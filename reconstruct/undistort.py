@@ -85,4 +85,4 @@ class DepthUndistorter:
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         if not self.identity:
             img = cv2.remap(img, self._map1, self._map2, cv2.INTER_LINEAR, borderValue=(0, 0, 0))
-        return np.ascontiguousarray(img[..., ::-1], dtype=np.uint8)
+        return np.asarray(cv2.cvtColor(np.asarray(img, np.uint8), cv2.COLOR_BGR2RGB), np.uint8)

@@ -60,22 +60,23 @@ def default_metrics(rig: Rig, default_result: FusionResult) -> dict[str, Any]:
 
 
 def test_accuracy_against_ground_truth(default_metrics: dict[str, Any]) -> None:
-    """Measured here: accuracy ~0.29 cm, completeness ~0.46 cm, Chamfer ~0.38 cm, F@1cm ~0.94 (precision ~0.99,
-    recall ~0.89). The issue's goal (Chamfer <= 0.3 cm, F@1cm >= 0.95) is not reached: ~11 % of the true surface
-    (top of head and shoulders, soles, inner limbs) is seen by no camera of this rig (docs/reconstruction.md)."""
+    """Measured here: accuracy ~0.29 cm, completeness ~0.36 cm, Chamfer ~0.33 cm, F@1cm ~0.955 (precision ~0.98,
+    recall ~0.93). The issue's goal is Chamfer <= 0.3 cm and F@1cm >= 0.95: the F-score is met on this frame,
+    Chamfer is not; ~15 % of the true surface (top of head and shoulders, soles, inner limbs) is seen by no camera
+    of this rig and is only closed along the carved hull (docs/reconstruction.md)."""
     m = default_metrics
     assert m["accuracy_cm"] < 0.35
-    assert m["chamfer_cm"] < 0.45
+    assert m["chamfer_cm"] < 0.37
     assert m["precision@1cm"] > 0.96
-    assert m["fscore@1cm"] > 0.9
+    assert m["fscore@1cm"] > 0.94
     assert m["fscore@2cm"] > 0.95
-    assert m["completeness@1cm"] > 0.85
-    assert m["normal_consistency"] > 0.7
+    assert m["completeness@1cm"] > 0.9
+    assert m["normal_consistency"] > 0.75
 
 
 def test_depth_upsampling_removes_nearest_pixel_rounding(rig: Rig, default_metrics: dict[str, Any]) -> None:
     """Open3D reads each voxel's nearest pixel: at the depth's own resolution that rounding is a systematic error
-    on slanted surfaces. Measured here: accuracy 0.33 -> 0.29 cm, Chamfer 0.40 -> 0.38 cm with 2x upsampling."""
+    on slanted surfaces. Measured here: accuracy 0.32 -> 0.29 cm, Chamfer 0.35 -> 0.33 cm with 2x upsampling."""
     assert TSDFParams().depth_upsample == 2
     nearest = evaluate(rig.fuse(depth_upsample=1).mesh, rig.truth, n_samples=50_000)
     assert default_metrics["accuracy_cm"] < nearest["accuracy_cm"] - 0.02
@@ -121,7 +122,16 @@ def test_mesh_is_the_subject_inside_the_capture_volume(rig: Rig, default_result:
     tlo, thi = rig.truth.vertices_m.min(axis=0), rig.truth.vertices_m.max(axis=0)
     np.testing.assert_allclose(lo, tlo, atol=0.03)
     np.testing.assert_allclose(hi, thi, atol=0.03)
-    assert rig.volume.contains(mesh.vertices_m).mean() > 0.99
+    # the depth is cut to the volume (its floor cut 1.5 cm up); the closing fills the feet down to the floor
+    # (z = 0), and the fused surface reaches at most one truncation distance beyond the volume: no floor
+    p = TSDFParams()
+    band = p.trunc_voxels * p.voxel_size_m
+    v = rig.volume
+    to_floor = v.model_copy(update={"z_min_m": 0.0})
+    grown = v.model_copy(update={"z_min_m": -band, "radius_m": v.radius_m + band})
+    assert to_floor.contains(mesh.vertices_m).mean() > 0.99
+    assert grown.contains(mesh.vertices_m).all()
+    assert mesh.vertices_m[:, 2].min() > -0.002
     # small components are gone: everything is one body
     assert mesh.without_small_components(1, 0.0).n_triangles == mesh.n_triangles
 
@@ -154,10 +164,25 @@ def test_open3d_default_weight_threshold_loses_the_surface(rig: Rig) -> None:
 
 
 def test_free_space_carving_closes_unseen_surface(rig: Rig, default_metrics: dict[str, Any]) -> None:
-    plain = rig.fuse(carve_free_space=False, fill_unobserved=False)
-    m = evaluate(plain.mesh, rig.truth, n_samples=50_000)
-    assert default_metrics["completeness_cm"] < m["completeness_cm"] - 0.03
-    assert default_metrics["recall@1cm"] > m["recall@1cm"] + 0.01
+    """Measured here: completeness 0.53 -> 0.36 cm, recall@1cm 0.85 -> 0.93 against fusion without carving and
+    closing; without the closing (carving only) 0.41 cm."""
+    plain = evaluate(
+        rig.fuse(carve_free_space=False, fill_unobserved=False).mesh, rig.truth, n_samples=50_000
+    )
+    assert default_metrics["completeness_cm"] < plain["completeness_cm"] - 0.1
+    assert default_metrics["recall@1cm"] > plain["recall@1cm"] + 0.05
+    unclosed = evaluate(rig.fuse(fill_unobserved=False).mesh, rig.truth, n_samples=50_000)
+    assert default_metrics["completeness_cm"] < unclosed["completeness_cm"] - 0.02
+
+
+def test_depth_edge_dropouts_beside_empty_pixels_carve(rig: Rig, default_metrics: dict[str, Any]) -> None:
+    """Stereo drops pixels along depth edges: if they said nothing, narrow gaps (arm and torso, the legs) would
+    never be seen empty and the closing would fill them. Measured here: accuracy 0.71 cm with carve_holes_px=0,
+    0.29 with the default 3."""
+    assert TSDFParams().carve_holes_px == 3
+    no_holes = evaluate(rig.fuse(carve_holes_px=0).mesh, rig.truth, n_samples=50_000)
+    assert default_metrics["accuracy_cm"] < no_holes["accuracy_cm"] - 0.2
+    assert default_metrics["chamfer_cm"] < no_holes["chamfer_cm"] - 0.1
 
 
 def test_vertex_colours_come_from_the_colour_images(rig: Rig, default_result: FusionResult) -> None:
@@ -185,6 +210,20 @@ def test_vertex_colours_come_from_the_colour_images(rig: Rig, default_result: Fu
     d = np.concatenate(diffs)
     assert d.size > 20_000
     assert np.median(d) < 12.0
+
+
+def test_closed_surface_takes_the_colours_of_what_the_cameras_saw(
+    rig: Rig, default_result: FusionResult
+) -> None:
+    """The patches the closing makes (top of the head, soles, gaps no camera saw) have no camera colour: their
+    vertices take the nearest observed vertex's, so none is left black (a fused voxel's colour starts at 0)."""
+    mesh = default_result.mesh
+    assert mesh.colours_rgb is not None
+    plain = rig.fuse(carve_free_space=False, fill_unobserved=False).mesh
+    assert mesh.n_vertices > 1.05 * plain.n_vertices  # the closing did add surface
+    assert plain.colours_rgb is not None
+    dark = (mesh.colours_rgb.max(axis=1) < 8).mean()
+    assert dark <= max(1e-3, 2 * (plain.colours_rgb.max(axis=1) < 8).mean())
 
 
 def test_fused_point_cloud_lies_on_the_surface(rig: Rig, default_result: FusionResult) -> None:
