@@ -465,15 +465,24 @@ CLOSED_COLOUR = (
 )  # colour of voxels the closing decided: marks the vertices next to them (_mesh_from_grid)
 
 
+def _voxels(grid: o3d.t.geometry.VoxelBlockGrid, name: str) -> npt.NDArray[np.float32]:
+    """An attribute as (capacity * r^3, channels), sharing the grid's memory; a block's voxels are consecutive,
+    x fastest, then y, then z."""
+    a = grid.attribute(name).numpy()
+    flat: npt.NDArray[np.float32] = a.reshape(-1, a.shape[-1])
+    return flat
+
+
 def _take_weights(grid: o3d.t.geometry.VoxelBlockGrid) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
-    """The active blocks' buffer indices and which of their voxels got weight; resets their tsdf and weight.
-    (The order of ``active_buf_indices`` may change from call to call under parallel hash map code: the mask
-    is only meaningful with the indices returned with it.)"""
+    """The active blocks' buffer indices and which of their voxels got weight (n, r^3); resets their tsdf
+    and weight. (The order of ``active_buf_indices`` may change from call to call under parallel hash map
+    code: the mask is only meaningful with the indices returned with it.)"""
     active = grid.hashmap().active_buf_indices().numpy().astype(np.int64)
-    weight = grid.attribute("weight").numpy()  # (capacity, r, r, r, 1), shares memory with the grid
-    seen: npt.NDArray[np.bool_] = np.asarray(weight[active] > 0)
+    r3 = int(np.prod(grid.attribute("weight").numpy().shape[1:4]))
+    weight = _voxels(grid, "weight").reshape(-1, r3)
+    seen: npt.NDArray[np.bool_] = weight[active] > 0
     weight[active] = 0.0
-    grid.attribute("tsdf").numpy()[active] = 0.0
+    _voxels(grid, "tsdf").reshape(-1, r3)[active] = 0.0
     return active, seen
 
 
@@ -488,38 +497,45 @@ def _close(
 ) -> None:
     """After the surface pass: voxels no surface observation reached are free (tsdf +1) where a camera saw
     through them (``carved``), and with ``fill`` inside (tsdf -1) where none did and they lie in ``volume``
-    (the capture volume down to the floor), so marching cubes closes the surface along the carved hull. Their weight is
-    one above the threshold (marching cubes skips voxels whose weight is not above it)."""
-    hashmap = grid.hashmap()
-    weight = grid.attribute("weight").numpy()  # (capacity, r, r, r, 1): voxel x fastest, then y, z
-    tsdf = grid.attribute("tsdf").numpy()
-    w = weight[active]
-    t = tsdf[active]
-    unseen = w == 0
-    free = unseen & carved
-    if fill:
-        inside = unseen & ~carved
-        if volume is not None and inside.any():
-            a, iz, iy, ix, _ = np.nonzero(inside)
-            r = w.shape[1]
-            keys = hashmap.key_tensor().numpy()[active[a]].astype(np.float64)
-            centres = (keys * r + np.stack([ix, iy, iz], axis=1)) * voxel_size_m
-            out = ~volume.contains(centres)
-            inside[a[out], iz[out], iy[out], ix[out], 0] = False
-            free[a[out], iz[out], iy[out], ix[out], 0] = True
-        t[inside] = -1.0
-        w[inside] = weight_threshold + 1.0
-        closed = free | inside
-    else:
-        closed = free
-    t[free] = 1.0
-    w[free] = weight_threshold + 1.0
-    tsdf[active] = t
-    weight[active] = w
-    colour = grid.attribute("color").numpy()  # (capacity, r, r, r, 3)
-    c = colour[active]
-    c[closed[..., 0]] = CLOSED_COLOUR
-    colour[active] = c
+    (the capture volume down to the floor), so marching cubes closes the surface along the carved hull. Their
+    weight is one above the threshold (marching cubes skips voxels whose weight is not above it), their colour
+    the sentinel :data:`CLOSED_COLOUR`."""
+    r = int(grid.attribute("weight").numpy().shape[1])
+    r3 = r**3
+    weight = _voxels(grid, "weight")
+    tsdf = _voxels(grid, "tsdf")
+    unseen = weight.reshape(-1, r3)[active] == 0  # (n, r^3)
+    if not fill:
+        unseen &= carved
+    a, off = np.nonzero(unseen)
+    flat = active[a] * r3 + off
+    free = carved[a, off]
+    if fill and volume is not None:
+        keys = grid.hashmap().key_tensor().numpy()[active[a[~free]]].astype(np.float64)
+        o = off[~free]
+        local = np.stack([o % r, (o // r) % r, o // (r * r)], axis=1)
+        outside = ~volume.contains((keys * r + local) * voxel_size_m)
+        free[np.flatnonzero(~free)[outside]] = True
+    tsdf[flat, 0] = np.where(free, np.float32(1.0), np.float32(-1.0))
+    weight[flat, 0] = np.float32(weight_threshold + 1.0)
+    _voxels(grid, "color")[flat] = CLOSED_COLOUR
+
+
+def _nearest_seen_colours(v: F64, t: npt.NDArray[np.int32], colours: U8, unseen: npt.NDArray[np.bool_]) -> U8:
+    """Colours for the ``unseen`` vertices: those of the nearest seen vertex on the border of the unseen patches
+    (seen vertices of triangles that have unseen ones too), taken in coordinate order so that ties do not
+    depend on marching cubes' thread-dependent vertex order. Grey if no vertex was seen."""
+    tri = np.take(unseen, t)
+    mixed = tri.any(axis=1) & ~tri.all(axis=1)
+    border = np.zeros(unseen.shape, dtype=bool)
+    border[t[mixed][~tri[mixed]]] = True
+    src = np.flatnonzero(border) if border.any() else np.flatnonzero(~unseen)
+    if src.size == 0:
+        return np.full((int(unseen.sum()), 3), 128, np.uint8)
+    src = src[np.lexsort((v[src, 2], v[src, 1], v[src, 0]))]
+    _, nearest = cKDTree(v[src], balanced_tree=False, compact_nodes=False).query(v[unseen], workers=-1)
+    out: U8 = colours[src[nearest]]
+    return out
 
 
 def _mesh_from_grid(grid: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float, colour: bool) -> MeshData:
@@ -538,12 +554,5 @@ def _mesh_from_grid(grid: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float
         # nearest vertex a camera saw
         unseen = (raw < -1e-3).any(axis=1)
         if unseen.any():
-            seen = np.flatnonzero(~unseen)
-            if seen.size:
-                # in coordinate order: marching cubes' vertex order varies with threads, ties must not
-                seen = seen[np.lexsort((v[seen, 2], v[seen, 1], v[seen, 0]))]
-                _, nearest = cKDTree(v[seen]).query(v[unseen])
-                colours[unseen] = colours[seen[nearest]]
-            else:
-                colours[unseen] = 128
+            colours[unseen] = _nearest_seen_colours(v, t, colours, unseen)
     return MeshData(v, t, colours)
