@@ -7,6 +7,7 @@ default depth noise, 640x400 aligned depth) and voxel size (4, 6, 10 mm), in one
   surface) - the full per-frame pipeline: undistort + clean depth, integrate, marching cubes, small components;
 - ``tsdf_nearest``: the defaults but the depth integrated at its own resolution (``depth_upsample=1``: each
   voxel reads its nearest pixel's depth, the rounding the default 2x upsampling removes);
+- ``tsdf_quadric``: the defaults plus the optional quadric depth smoothing (5 px radius, sigma 3 px);
 - ``tsdf_plain``: the defaults without carving/closing (each camera integrates only its own blocks);
 - ``legacy``: the baseline, Open3D's legacy ``UniformTSDFVolume`` (a dense cube of 1.9 m around the subject;
   the legacy ScalableTSDFVolume returns empty volumes in this Open3D), fed the same cleaned depth and colour;
@@ -117,6 +118,7 @@ def _rig_figures(subject: Path, empty: Path, repeats: int) -> dict[str, Any]:
         for name, extra in (
             ("tsdf", {}),
             ("tsdf_nearest", {"depth_upsample": 1}),
+            ("tsdf_quadric", {"quadric_radius_px": 5, "quadric_sigma_px": 3.0}),
             ("tsdf_plain", {"carve_free_space": False, "fill_unobserved": False}),
         ):
             fusion = TSDFFusion(cams, TSDFParams(voxel_size_m=vox_mm / 1000.0, **extra), volume, background)

@@ -27,6 +27,7 @@ BENCHMARKS = [
     "bench_record",
     "bench_calibration",
     "bench_fusion",
+    "bench_fusion_limits",
     "bench_pifu",
     "bench_jobs",
 ]
