@@ -68,7 +68,7 @@ def test_accuracy_against_ground_truth(default_metrics: dict[str, Any]) -> None:
     assert m["accuracy_cm"] < 0.35
     assert m["chamfer_cm"] < 0.37
     assert m["precision@1cm"] > 0.96
-    assert m["fscore@1cm"] > 0.94
+    assert m["fscore@1cm"] >= 0.95  # the goal (measured 0.955)
     assert m["fscore@2cm"] > 0.95
     assert m["completeness@1cm"] > 0.9
     assert m["normal_consistency"] > 0.75

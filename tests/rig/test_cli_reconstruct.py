@@ -74,6 +74,7 @@ def test_second_run_from_a_spec_file_has_nothing_to_do(job: Path, takes: SimTake
                     "voxel_size_m": 0.008,
                     "carve_free_space": False,
                     "fill_unobserved": False,
+                    "depth_upsample": 1,
                     "decimate_triangles": 60000,
                 },
             }
