@@ -30,12 +30,19 @@ _BASIS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))  # (power of dx, power
 _MOMENTS = tuple(sorted({(a1 + a2, b1 + b2) for a1, b1 in _BASIS for a2, b2 in _BASIS}))
 
 
+def depth_range_3x3(depth_mm: F32, valid: B) -> F32:
+    """Per pixel, the range (max - min) of the valid depths in its 3x3 neighbourhood; invalid neighbours are
+    ignored (-inf where none is valid: callers look at valid pixels only)."""
+    k3 = np.ones((3, 3), np.uint8)
+    d = np.asarray(depth_mm, np.float32)
+    hi = cv2.dilate(np.where(valid, d, np.float32(0.0)), k3)
+    lo = cv2.erode(np.where(valid, d, np.float32(np.inf)), k3)
+    return np.asarray(hi - lo, np.float32)
+
+
 def edge_pixels(smooth_mm: F32, valid: B, edge_rel: float, grow: int) -> B:
     """Valid pixels whose 3x3 depth range exceeds ``edge_rel`` of their depth, grown by ``grow`` pixels."""
-    k3 = np.ones((3, 3), np.uint8)
-    hi = cv2.dilate(np.where(valid, smooth_mm, np.float32(0.0)), k3)
-    lo = cv2.erode(np.where(valid, smooth_mm, np.float32(np.inf)), k3)
-    edge = (valid & ((hi - lo) > np.float32(edge_rel) * smooth_mm)).astype(np.uint8)
+    edge = (valid & (depth_range_3x3(smooth_mm, valid) > np.float32(edge_rel) * smooth_mm)).astype(np.uint8)
     if grow > 0:
         edge = np.asarray(cv2.dilate(edge, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)), np.uint8)
     return edge.astype(bool)
@@ -84,7 +91,7 @@ def quadric_smooth(
         )
 
     moments = {ab: corr(m, *ab) for ab in _MOMENTS}
-    sel = use  # fit where the pixel itself is usable
+    sel = use  # the fit is made where the pixel itself is usable
     n = int(sel.sum())
     M = np.empty((n, 6, 6))
     rhs = np.empty((n, 6))

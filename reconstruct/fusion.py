@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from capture.records import Frame
 from reconstruct.background import BackgroundModel
 from reconstruct.cameras import FusionCamera
-from reconstruct.depthfilter import quadric_smooth
+from reconstruct.depthfilter import depth_range_3x3, quadric_smooth
 from reconstruct.errors import ReconstructError
 from reconstruct.meshdata import MeshData, tensor
 from reconstruct.undistort import DepthUndistorter
@@ -188,10 +188,8 @@ def upsample_depth(depth: U16, factor: int, far_mm: int, jump_rel: float) -> U16
     out = np.asarray(cv2.resize(depth, (factor * w, factor * h), interpolation=cv2.INTER_NEAREST), np.uint16)
     d = depth.astype(np.float32)
     surface = (depth > 0) & (depth < far_mm)
-    k3 = np.ones((3, 3), np.uint8)
-    hi = cv2.dilate(np.where(surface, d, np.float32(0.0)), k3)
-    lo = cv2.erode(np.where(surface, d, np.float32(np.inf)), k3)
-    smooth = (cv2.erode(surface.view(np.uint8), k3) > 0) & (hi - lo <= np.float32(jump_rel) * d)
+    whole = cv2.erode(surface.view(np.uint8), np.ones((3, 3), np.uint8)) > 0  # all 3x3 neighbours surface
+    smooth = whole & (depth_range_3x3(d, surface) <= np.float32(jump_rel) * d)
     rows = np.flatnonzero(smooth.any(axis=1))
     cols = np.flatnonzero(smooth.any(axis=0))
     if rows.size == 0:
@@ -339,10 +337,7 @@ class TSDFFusion:
         valid = measured & ~empty
         df = np.where(valid, d, 0).astype(np.float32)
         if p.edge_jump_rel > 0:
-            kernel = np.ones((3, 3), np.uint8)
-            far = cv2.dilate(df, kernel)
-            near = cv2.erode(np.where(valid, df, np.float32(1e6)), kernel)
-            valid &= (far - near) <= np.float32(p.edge_jump_rel) * df
+            valid &= depth_range_3x3(df, valid) <= np.float32(p.edge_jump_rel) * df
         if p.bilateral_px > 0:
             smooth = np.asarray(
                 cv2.bilateralFilter(df, p.bilateral_px, p.bilateral_sigma_mm, p.bilateral_sigma_px),
@@ -460,9 +455,8 @@ class TSDFFusion:
         return points, rgb
 
 
-CLOSED_COLOUR = (
-    -1000.0
-)  # colour of voxels the closing decided: marks the vertices next to them (_mesh_from_grid)
+# colour of voxels the closing decided: marks the vertices next to them (_mesh_from_grid)
+CLOSED_COLOUR = -1000.0
 
 
 def _voxels(grid: o3d.t.geometry.VoxelBlockGrid, name: str) -> npt.NDArray[np.float32]:
