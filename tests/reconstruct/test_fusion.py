@@ -55,6 +55,12 @@ def default_result(rig: Rig) -> FusionResult:
 
 
 @pytest.fixture(scope="module")
+def plain_result(rig: Rig) -> FusionResult:
+    """Fusion without carving and closing: each camera integrates only its own blocks."""
+    return rig.fuse(carve_free_space=False, fill_unobserved=False)
+
+
+@pytest.fixture(scope="module")
 def default_metrics(rig: Rig, default_result: FusionResult) -> dict[str, Any]:
     return evaluate(default_result.mesh, rig.truth, n_samples=50_000)
 
@@ -154,21 +160,20 @@ def test_background_model_alone_removes_the_floor(rig: Rig) -> None:
     assert m["precision@2cm"] > 0.9
 
 
-def test_open3d_default_weight_threshold_loses_the_surface(rig: Rig) -> None:
+def test_open3d_default_weight_threshold_loses_the_surface(rig: Rig, plain_result: FusionResult) -> None:
     """ANCHORS' trap: extract_triangle_mesh defaults to weight_threshold=3, but a surface voxel of a 4-camera
     rig is seen by 1-2 cameras; our default (0.5) keeps it."""
     assert TSDFParams().weight_threshold < 1.0
     strict = rig.fuse(weight_threshold=3.0, carve_free_space=False, fill_unobserved=False)
-    loose = rig.fuse(carve_free_space=False, fill_unobserved=False)
-    assert strict.mesh.n_triangles < 0.2 * loose.mesh.n_triangles
+    assert strict.mesh.n_triangles < 0.2 * plain_result.mesh.n_triangles
 
 
-def test_free_space_carving_closes_unseen_surface(rig: Rig, default_metrics: dict[str, Any]) -> None:
+def test_free_space_carving_closes_unseen_surface(
+    rig: Rig, default_metrics: dict[str, Any], plain_result: FusionResult
+) -> None:
     """Measured here: completeness 0.53 -> 0.36 cm, recall@1cm 0.85 -> 0.93 against fusion without carving and
     closing; without the closing (carving only) 0.41 cm."""
-    plain = evaluate(
-        rig.fuse(carve_free_space=False, fill_unobserved=False).mesh, rig.truth, n_samples=50_000
-    )
+    plain = evaluate(plain_result.mesh, rig.truth, n_samples=50_000)
     assert default_metrics["completeness_cm"] < plain["completeness_cm"] - 0.1
     assert default_metrics["recall@1cm"] > plain["recall@1cm"] + 0.05
     unclosed = evaluate(rig.fuse(fill_unobserved=False).mesh, rig.truth, n_samples=50_000)
@@ -213,13 +218,13 @@ def test_vertex_colours_come_from_the_colour_images(rig: Rig, default_result: Fu
 
 
 def test_closed_surface_takes_the_colours_of_what_the_cameras_saw(
-    rig: Rig, default_result: FusionResult
+    default_result: FusionResult, plain_result: FusionResult
 ) -> None:
     """The patches the closing makes (top of the head, soles, gaps no camera saw) have no camera colour: their
     vertices take the nearest observed vertex's, so none is left black (a fused voxel's colour starts at 0)."""
     mesh = default_result.mesh
     assert mesh.colours_rgb is not None
-    plain = rig.fuse(carve_free_space=False, fill_unobserved=False).mesh
+    plain = plain_result.mesh
     assert mesh.n_vertices > 1.05 * plain.n_vertices  # the closing did add surface
     assert plain.colours_rgb is not None
     dark = (mesh.colours_rgb.max(axis=1) < 8).mean()
