@@ -177,5 +177,7 @@ def run(repeats: int = 5) -> dict[str, Any]:
             result[rig_name] = _rig_figures(subject, empty, repeats)
     result["load_average_end"] = os.getloadavg()
     four = result["sim-4cam"]["6mm"]
-    result["goal_4cam_6mm_le_100ms"] = {k: four[k] for k in ("tsdf_ms", "tsdf_nearest_ms", "tsdf_plain_ms")}
+    result["goal_4cam_6mm_le_100ms"] = {
+        k: four[k] for k in ("tsdf_ms", "tsdf_nearest_ms", "tsdf_quadric_ms", "tsdf_plain_ms")
+    }
     return result

@@ -10,7 +10,10 @@ On the 4-camera rig's clothed subject (as ``bench_fusion``; one frame; cm):
 - ``unseen_share``: the share of the true surface (area samples) that no camera sees: a camera sees a sample if
   it is in its image, the first hit of the ray from the camera, and faces it (incidence cos > 0.2);
   ``completeness_unseen_cm`` is the completeness figure's part from those samples (its mean over all samples
-  counts them with weight unseen_share).
+  counts them with weight unseen_share);
+- ``sensor_depth_error``: per camera, the cleaned sensor depth minus the exact depth on the pixels where both
+  see the subject (mm): median, 1st/99th percentiles, the share of pixels more than 2 cm off (self-occlusion
+  edges, where stereo gives a foreground pixel the depth behind it) and their share of the absolute error.
 
     .venv/bin/python benchmarks/run.py fusion_limits
 """
@@ -93,6 +96,23 @@ def run() -> dict[str, Any]:
         result[~np.isfinite(z) & (cleaned > 0)] = fusion.far_mm  # the sensor's empty pixels stay empty
         return result
 
+    # the cleaned sensor depth against the exact depth, where both see the subject (mm)
+    errors = {}
+    for c in cams:
+        cleaned = real_clean(c.camera_id, sync_set[c.camera_id].depth_mm).astype(np.float64)
+        z = exact[c.camera_id]
+        both = (cleaned > 0) & (cleaned < fusion.far_mm) & np.isfinite(z)
+        e = cleaned[both] - z[both]
+        errors[c.camera_id] = {
+            "pixels": int(both.sum()),
+            "median_mm": round(float(np.median(e)), 2),
+            "p01_p99_mm": [round(float(x), 1) for x in np.percentile(e, [1, 99])],
+            "share_over_20mm": round(float((np.abs(e) > 20.0).mean()), 4),
+            "share_of_abs_error_from_over_20mm": round(
+                float(np.abs(e)[np.abs(e) > 20.0].sum() / np.abs(e).sum()), 3
+            ),
+        }
+    out["sensor_depth_error"] = errors
     fusion.clean_depth = exact_clean  # type: ignore[method-assign]
     perfect = fusion.fuse(sync_set).mesh
     fusion.close()

@@ -28,6 +28,7 @@ BENCHMARKS = [
     "bench_calibration",
     "bench_fusion",
     "bench_fusion_limits",
+    "bench_fusion_params",
     "bench_pifu",
     "bench_jobs",
 ]
