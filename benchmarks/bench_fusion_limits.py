@@ -7,6 +7,8 @@ On the 4-camera rig's clothed subject (as ``bench_fusion``; one frame; cm):
 - ``exact_depth``: the same, every camera's cleaned depth replaced by the true depth (the truth mesh ray-cast
   through each undistorted pixel, to the mm), with the same empty pixels (background, outside the volume) - what
   the pipeline would make of a perfect depth sensor;
+- ``outliers_exact``: the sensor's depth with only its outliers (pixels more than 2 cm from the exact depth)
+  replaced by the exact depth: what a perfect outlier filter could gain at most;
 - ``unseen_share``: the share of the true surface (area samples) that no camera sees: a camera sees a sample if
   it is in its image, the first hit of the ray from the camera, and faces it (incidence cos > 0.2);
   ``completeness_unseen_cm`` is the completeness figure's part from those samples (its mean over all samples
@@ -113,6 +115,17 @@ def run() -> dict[str, Any]:
             ),
         }
     out["sensor_depth_error"] = errors
+
+    def outliers_exact(camera_id: str, depth_mm: np.ndarray) -> np.ndarray:
+        cleaned = real_clean(camera_id, depth_mm)
+        z = exact[camera_id]
+        bad = (cleaned > 0) & (cleaned < fusion.far_mm) & np.isfinite(z) & (np.abs(cleaned - z) > 20.0)
+        cleaned[bad] = np.round(z[bad]).astype(np.uint16)
+        return cleaned
+
+    fusion.clean_depth = outliers_exact  # type: ignore[method-assign]
+    fixed = fusion.fuse(sync_set).mesh
+    out["outliers_exact"] = {k: round(evaluate(fixed, truth, n_samples=50_000)[k], 4) for k in KEYS}
     fusion.clean_depth = exact_clean  # type: ignore[method-assign]
     perfect = fusion.fuse(sync_set).mesh
     fusion.close()

@@ -13,7 +13,8 @@ Conventions (both reported, see docs/reconstruction.md):
 - ``normal_consistency``: mean |cos| between each sample's face normal and the normal of the closest face on
   the other mesh, averaged over both directions (1 = perfect).
 
-Samples: ``n_samples`` points per mesh, area-uniform over triangles, from ``numpy.random.default_rng(seed)``.
+Samples: ``n_samples`` points per mesh, area-uniform over triangles, from ``numpy.random.default_rng(seed)``, drawn
+from the meshes in canonical order (the figures do not depend on vertex or triangle order).
 """
 
 from __future__ import annotations
@@ -82,9 +83,12 @@ class SurfaceQuery:
 def evaluate(
     recon: MeshData, truth: MeshData, n_samples: int = DEFAULT_SAMPLES, seed: int = DEFAULT_SEED
 ) -> dict[str, Any]:
-    """All figures of the module docstring for one reconstruction against its ground truth."""
+    """All figures of the module docstring for one reconstruction against its ground truth. Both meshes are
+    taken in canonical order first, so the figures depend on the geometry only, not on the order of vertices
+    and triangles (marching cubes' order changes with its threads)."""
     if recon.n_triangles == 0:
         raise ReconstructError("the reconstruction is empty (no triangles): nothing to evaluate")
+    recon, truth = recon.canonical(), truth.canonical()
     p_rec, n_rec = sample_surface(recon, n_samples, seed)
     p_gt, n_gt = sample_surface(truth, n_samples, seed + 1)
     d_rec_gt, n_gt_at_rec = SurfaceQuery(truth).closest(p_rec)

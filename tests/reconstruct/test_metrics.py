@@ -67,3 +67,22 @@ def test_empty_reconstruction_is_a_clear_error() -> None:
     empty = MeshData(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
     with pytest.raises(ReconstructError, match="empty"):
         evaluate(empty, sphere(0.5))
+
+
+def test_figures_do_not_depend_on_vertex_or_triangle_order() -> None:
+    """Marching cubes' output order changes with its threads: the same geometry in another order (vertices
+    permuted, triangles shuffled and their vertices rotated) must give exactly the same figures."""
+    truth = sphere(0.5, 80)
+    bumpy = sphere(0.5, 50)
+    rng = np.random.default_rng(3)
+    v = bumpy.vertices_m * (1.0 + 0.01 * np.sin(7.0 * bumpy.vertices_m[:, :1]))
+    recon = MeshData(v, bumpy.triangles)
+    perm = rng.permutation(recon.n_vertices)
+    inverse = np.empty_like(perm)
+    inverse[perm] = np.arange(perm.size)
+    t = inverse[recon.triangles][rng.permutation(recon.n_triangles)]
+    t = np.roll(t, 1, axis=1)
+    shuffled = MeshData(v[perm], t.astype(np.int32))
+    a, b = evaluate(recon, truth, n_samples=20_000), evaluate(shuffled, truth, n_samples=20_000)
+    assert a["chamfer_cm"] > 0.05  # not a trivial comparison
+    assert a == b
