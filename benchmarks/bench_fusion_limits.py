@@ -101,7 +101,9 @@ def run() -> dict[str, Any]:
     # the cleaned sensor depth against the exact depth, where both see the subject (mm)
     errors = {}
     for c in cams:
-        cleaned = real_clean(c.camera_id, sync_set[c.camera_id].depth_mm).astype(np.float64)
+        raw = sync_set[c.camera_id].depth_mm
+        assert raw is not None
+        cleaned = real_clean(c.camera_id, raw).astype(np.float64)
         z = exact[c.camera_id]
         both = (cleaned > 0) & (cleaned < fusion.far_mm) & np.isfinite(z)
         e = cleaned[both] - z[both]
