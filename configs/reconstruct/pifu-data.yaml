@@ -1,11 +1,11 @@
 # A simulated PIFu training dataset: `rig pifu data --config configs/reconstruct/pifu-data.yaml --out runs/pifu-data`.
-# 30 training subjects x 4 frames and 5 held-out subjects x 2 frames: 130 examples, built in 11 min on this
-# 2-core machine while it was shared (about 2.5-3.5 s of rendering and sampling per subject frame otherwise).
+# 60 training subjects x 4 frames and 5 held-out subjects x 2 frames: 250 examples (the shipped models' data);
+# the first 130 took 11 min on this 2-core machine while it was shared, the 30 subjects added later 4 min.
 kind: pifu-data
 rig: ../rigs/sim-4cam.yaml          # camera layout (relative to this file); a studio names its own rig
 calibration: null                   # or a calibration file (rig calibrate solve): its cameras replace the rig's
 seed: 0                             # every subject's seed derives from it; val seeds never equal train seeds
-train: {subjects: 30, frames: 4}    # frames spread evenly over each subject's motion
+train: {subjects: 60, frames: 4}    # frames spread evenly over each subject's motion
 val: {subjects: 5, frames: 2}
 motions: [stand, turn_around, walk_in_place, wave, squat, arms_raised]
 garments:

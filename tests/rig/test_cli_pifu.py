@@ -38,7 +38,7 @@ def _config(tmp_path: Path, extra: str = "") -> Path:
 
 def test_the_shipped_config_loads() -> None:
     cfg = load_data_config(REPO / "configs" / "reconstruct" / "pifu-data.yaml")
-    assert cfg.train.subjects == 30 and cfg.val.subjects == 5 and cfg.size == 256
+    assert cfg.train.subjects == 60 and cfg.val.subjects == 5 and cfg.size == 256
 
 
 def test_tiny_dataset_builds_and_resumes(tmp_path: Path) -> None:
