@@ -39,6 +39,7 @@ from reconstruct.meshdata import MeshData, read_mesh, tensor
 from reconstruct.metrics import SurfaceQuery, evaluate, sample_surface
 from reconstruct.volume import volume_from_rig_config
 
+OUTLIER_MM = 20.0  # a cleaned depth pixel this far from the exact depth is an outlier
 KEYS = ("chamfer_cm", "accuracy_cm", "completeness_cm", "fscore@1cm", "completeness@1cm")
 
 
@@ -111,9 +112,9 @@ def run() -> dict[str, Any]:
             "pixels": int(both.sum()),
             "median_mm": round(float(np.median(e)), 2),
             "p01_p99_mm": [round(float(x), 1) for x in np.percentile(e, [1, 99])],
-            "share_over_20mm": round(float((np.abs(e) > 20.0).mean()), 4),
+            "share_over_20mm": round(float((np.abs(e) > OUTLIER_MM).mean()), 4),
             "share_of_abs_error_from_over_20mm": round(
-                float(np.abs(e)[np.abs(e) > 20.0].sum() / np.abs(e).sum()), 3
+                float(np.abs(e)[np.abs(e) > OUTLIER_MM].sum() / np.abs(e).sum()), 3
             ),
         }
     out["sensor_depth_error"] = errors
@@ -121,7 +122,7 @@ def run() -> dict[str, Any]:
     def outliers_exact(camera_id: str, depth_mm: np.ndarray) -> np.ndarray:
         cleaned = real_clean(camera_id, depth_mm)
         z = exact[camera_id]
-        bad = (cleaned > 0) & (cleaned < fusion.far_mm) & np.isfinite(z) & (np.abs(cleaned - z) > 20.0)
+        bad = (cleaned > 0) & (cleaned < fusion.far_mm) & np.isfinite(z) & (np.abs(cleaned - z) > OUTLIER_MM)
         cleaned[bad] = np.round(z[bad]).astype(np.uint16)
         return cleaned
 

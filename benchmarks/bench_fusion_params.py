@@ -61,7 +61,7 @@ def run(frames: int = 2, repeats: int = 3) -> dict[str, Any]:
         fusion = TSDFFusion(cams, TSDFParams(**change), volume, background)
         figures = []
         for sync_set, truth in zip(sets, truths, strict=True):
-            m = evaluate(fusion.fuse(sync_set).mesh.canonical(), truth, n_samples=50_000)
+            m = evaluate(fusion.fuse(sync_set).mesh, truth, n_samples=50_000)
             figures.append([m[k] for k in KEYS])
         times = []
         for _ in range(repeats):
