@@ -66,7 +66,7 @@ def save_checkpoint(ck: Checkpoint, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _differences(a: PifuNetConfig, b: PifuNetConfig) -> str:
+def net_differences(a: PifuNetConfig, b: PifuNetConfig) -> str:
     da, db = a.model_dump(mode="json"), b.model_dump(mode="json")
     return ", ".join(f"{k} {da[k]!r} vs {db[k]!r}" for k in da if da[k] != db.get(k))
 
@@ -102,7 +102,7 @@ def load_checkpoint(
         )
     if expect is not None and net != expect:
         raise CheckpointError(
-            f"{path} was trained with another network config ({_differences(net, expect)}): resume it with "
+            f"{path} was trained with another network config ({net_differences(net, expect)}): resume it with "
             "the config it was trained with, or train into a new output folder"
         )
     ck = Checkpoint(

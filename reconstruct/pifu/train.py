@@ -31,7 +31,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from capture.manifest import atomic_write_bytes
 from reconstruct.errors import ReconstructError
-from reconstruct.pifu.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from reconstruct.pifu.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    load_checkpoint,
+    net_differences,
+    save_checkpoint,
+)
 from reconstruct.pifu.model import MultiViewPifu, PifuNetConfig
 
 log = logging.getLogger(__name__)
@@ -72,6 +78,11 @@ class TrainConfig(BaseModel):
     train_data: list[Path] = Field(..., min_length=1, description="folders of training examples (.npz)")
     val_data: list[Path] = Field(default_factory=list, description="folders of held-out examples")
     optim: OptimConfig = Field(default_factory=OptimConfig)
+    init: Path | None = Field(
+        None,
+        description="warm start: the weights of this checkpoint or model file (the same network config); the "
+        "optimizer, learning-rate schedule and history start fresh",
+    )
 
 
 def load_train_config(path: Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
@@ -94,6 +105,8 @@ def load_train_config(path: Path, overrides: dict[str, Any] | None = None) -> Tr
         if isinstance(raw.get(key), str):
             raw[key] = [raw[key]]
         raw[key] = [str(_resolve(path.parent, Path(p))) for p in raw.get(key) or []]
+    if isinstance(raw.get("init"), str):
+        raw["init"] = str(_resolve(path.parent, Path(raw["init"])))
     try:
         return TrainConfig.model_validate(raw)
     except ValidationError as e:
@@ -192,8 +205,20 @@ class Trainer:
                     "another --out"
                 )
             self._resume(last)
+        elif cfg.init is not None:
+            self._warm_start(cfg.init)
 
     # ---- state
+    def _warm_start(self, path: Path) -> None:
+        ck = load_checkpoint(path)
+        if ck.net != self.cfg.net:
+            raise CheckpointError(
+                f"init {path} holds another network ({net_differences(ck.net, self.cfg.net)} in this "
+                "config): a warm start needs the same net config as the model it starts from; copy its net section, or drop init"
+            )
+        self.model.load_state_dict(ck.state_dict)
+        log.info("warm start from %s (trained %d epochs)", path, ck.epoch)
+
     def _resume(self, path: Path) -> None:
         ck = load_checkpoint(path, expect=self.cfg.net)
         self.model.load_state_dict(ck.state_dict)

@@ -203,3 +203,29 @@ def test_config_errors_name_the_field(tmp_path: Path) -> None:
     missing.write_text(yaml.safe_dump({"kind": "pifu-training", "name": "m", "train_data": ["nowhere"]}))
     with pytest.raises(ReconstructError, match="does not exist: build it with `rig pifu data`"):
         Trainer(load_train_config(missing), tmp_path / "y")
+
+
+def test_warm_start_begins_from_the_given_weights(tmp_path: Path) -> None:
+    base_cfg = _config(tmp_path, {**TINY, "variant": "rgb"}, epochs=40)
+    train(base_cfg, tmp_path / "base")
+    base = load_checkpoint(tmp_path / "base" / BEST)
+    raw = yaml.safe_load(base_cfg.read_text())
+    raw.update(name="fine-tune", init="base/best.pt")  # relative to the config file, like the data folders
+    raw["optim"]["epochs"] = 1
+    ft_cfg = tmp_path / "ft.yaml"
+    ft_cfg.write_text(yaml.safe_dump(raw))
+    trainer = Trainer(load_train_config(ft_cfg), tmp_path / "ft")
+    assert trainer.step == 0 and trainer.history == []  # a new run: fresh schedule and history ...
+    for k, v in base.state_dict.items():  # ... from the base model's weights
+        torch.testing.assert_close(trainer.model.state_dict()[k], v, rtol=0, atol=0, msg=k)
+    # it validates exactly as the base model did at its best epoch, far better than a fresh network
+    assert trainer.validate()["val_loss"] == pytest.approx(base.metrics["val_loss"], rel=1e-5)
+    fresh = Trainer(load_train_config(base_cfg), tmp_path / "fresh")
+    assert fresh.validate()["val_occ"] > 2 * base.metrics["val_occ"], (fresh.validate(), base.metrics)
+    # a base of another network is refused, naming the difference
+    raw["net"] = {**TINY, "variant": "rgb", "hg_channels": 24}
+    ft_cfg.write_text(yaml.safe_dump(raw))
+    with pytest.raises(
+        CheckpointError, match=r"init .*best\.pt holds another network \(hg_channels 16 vs 24 in this config"
+    ):
+        Trainer(load_train_config(ft_cfg), tmp_path / "ft2")
