@@ -121,6 +121,14 @@ class TSDFParams(BaseModel):
         description="with carving: voxels of active blocks no camera observed (inside the body, hidden from "
         "every camera) count as inside, so the mesh closes over unseen surface along the carved hull",
     )
+    close_smoothing: int = Field(
+        5,
+        ge=0,
+        le=50,
+        description="with carving: Jacobi iterations that relax the closed voxels' values (+1 free, -1 inside) "
+        "towards the mean of their neighbours, seen voxels held fixed and free ones kept positive: the closed "
+        "surface meets the seen one without a step and lies between voxels instead of on their faces; 0 = off",
+    )
     colour: bool = Field(True, description="fuse vertex colours from the colour images")
     min_component_triangles: int = Field(
         300, ge=0, description="drop connected components with fewer triangles"
@@ -415,7 +423,15 @@ class TSDFFusion:
             else:
                 grid.integrate(blocks, dimg, cp.K_up, cp.T_cam_world, 1000.0, p.depth_max_m, trunc)
         if carved is not None:
-            _close(grid, *carved, p.weight_threshold, p.fill_unobserved, self._fill_bounds, p.voxel_size_m)
+            _close(
+                grid,
+                *carved,
+                p.weight_threshold,
+                p.fill_unobserved,
+                self._fill_bounds,
+                p.voxel_size_m,
+                p.close_smoothing,
+            )
         t2 = time.perf_counter()
         mesh = _mesh_from_grid(grid, p.weight_threshold, use_colour)
         t3 = time.perf_counter()
@@ -457,6 +473,7 @@ class TSDFFusion:
 
 # colour of voxels the closing decided: marks the vertices next to them (_mesh_from_grid)
 CLOSED_COLOUR = -1000.0
+FREE_FLOOR = np.float32(0.02)  # a relaxed closed voxel a camera saw through stays at least this far outside
 
 
 def _voxels(grid: o3d.t.geometry.VoxelBlockGrid, name: str) -> npt.NDArray[np.float32]:
@@ -488,12 +505,13 @@ def _close(
     fill: bool,
     volume: CaptureVolume | None,
     voxel_size_m: float,
+    smoothing: int = 0,
 ) -> None:
     """After the surface pass: voxels no surface observation reached are free (tsdf +1) where a camera saw
     through them (``carved``), and with ``fill`` inside (tsdf -1) where none did and they lie in ``volume``
     (the capture volume down to the floor), so marching cubes closes the surface along the carved hull. Their
     weight is one above the threshold (marching cubes skips voxels whose weight is not above it), their colour
-    the sentinel :data:`CLOSED_COLOUR`."""
+    the sentinel :data:`CLOSED_COLOUR`. ``smoothing`` > 0 then relaxes their values (:func:`_relax_closed`)."""
     r = int(grid.attribute("weight").numpy().shape[1])
     r3 = r**3
     weight = _voxels(grid, "weight")
@@ -513,6 +531,71 @@ def _close(
     tsdf[flat, 0] = np.where(free, np.float32(1.0), np.float32(-1.0))
     weight[flat, 0] = np.float32(weight_threshold + 1.0)
     _voxels(grid, "color")[flat] = CLOSED_COLOUR
+    if smoothing > 0 and flat.size:
+        _relax_closed(grid, active, a, off, free, weight_threshold, smoothing)
+
+
+def _relax_closed(
+    grid: o3d.t.geometry.VoxelBlockGrid,
+    active: npt.NDArray[np.int64],
+    a: npt.NDArray[np.int64],
+    off: npt.NDArray[np.int64],
+    free: npt.NDArray[np.bool_],
+    weight_threshold: float,
+    iterations: int,
+) -> None:
+    """Jacobi iterations on the closed voxels (block ``active[a]``, voxel ``off``): each takes the mean tsdf of
+    its 6 neighbours that marching cubes uses (weight above the threshold, across block borders); voxels a
+    surface observation reached stay fixed, and ``free`` ones (a camera saw through them) stay at least
+    :data:`FREE_FLOOR`, so the surface never moves into seen-empty space. Works on the active blocks as dense
+    (n, r, r, r) arrays; a block's border voxels take their outer neighbours from its face neighbour blocks."""
+    r = int(grid.attribute("weight").numpy().shape[1])
+    tsdf = _voxels(grid, "tsdf").reshape(-1, r, r, r)  # [block, z, y, x]
+    weight = _voxels(grid, "weight").reshape(-1, r, r, r)
+    n = active.size
+    values = tsdf[active]
+    usable = (weight[active] > weight_threshold).astype(np.float32)
+    closed = np.zeros(values.shape, dtype=bool)
+    zyx = (off // (r * r), (off // r) % r, off % r)
+    closed[(a, *zyx)] = True
+    floor = np.full(values.shape, -np.inf, np.float32)
+    floor[(a[free], *(c[free] for c in zyx))] = FREE_FLOOR
+    # each block's face neighbour (its index in ``active``, or n: none) along z, y, x, both ways
+    keys = grid.hashmap().key_tensor().numpy()[active].astype(np.int64)
+    lo = keys.min(axis=0) - 1
+    lut = np.full(tuple(keys.max(axis=0) - lo + 2), n, np.int64)
+    kz = keys - lo
+    lut[kz[:, 0], kz[:, 1], kz[:, 2]] = np.arange(n)
+    nbr = {}
+    for axis in range(3):  # keys are (x, y, z); arrays are [z, y, x]
+        for step in (-1, 1):
+            k = kz.copy()
+            k[:, axis] += step
+            nbr[(2 - axis, step)] = lut[k[:, 0], k[:, 1], k[:, 2]]
+
+    def neighbour_sum(v: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Per voxel, the sum of its 6 neighbours' values (0 where a neighbour block is not active)."""
+        ext = np.concatenate([v, np.zeros((1, r, r, r), np.float32)])  # block n: none (zeros)
+        total = np.zeros_like(v)
+        for ax in (1, 2, 3):
+            lo_, hi_ = [slice(None)] * 4, [slice(None)] * 4
+            lo_[ax], hi_[ax] = slice(0, -1), slice(1, None)
+            total[tuple(hi_)] += v[tuple(lo_)]  # the neighbour below along this axis, inside the block
+            total[tuple(lo_)] += v[tuple(hi_)]  # ... above
+            for step in (-1, 1):  # the border planes, from the face neighbour blocks
+                dst: list[slice | int] = [slice(None)] * 4
+                src: list[slice | int | npt.NDArray[np.int64]] = [slice(None)] * 4
+                dst[ax], src[ax] = (0, r - 1) if step < 0 else (r - 1, 0)
+                src[0] = nbr[(ax - 1, step)]
+                total[tuple(dst)] += ext[tuple(src)]
+        return total
+
+    count = neighbour_sum(usable)
+    move = closed & (count > 0)
+    for _ in range(iterations):
+        mean = neighbour_sum(values * usable) / np.maximum(count, 1.0)
+        values = np.where(move, np.maximum(mean, floor), values)
+    tsdf[active] = values
 
 
 def _nearest_seen_colours(v: F64, t: npt.NDArray[np.int32], colours: U8, unseen: npt.NDArray[np.bool_]) -> U8:

@@ -84,18 +84,23 @@ class MeshData:
         colours = None if self.colours_rgb is None else self.colours_rgb[order]
         return MeshData(v[order], t.astype(np.int32), colours)
 
-    def without_small_components(self, min_triangles: int, min_share: float) -> MeshData:
-        """Drops connected components (sharing vertices) with fewer than ``min_triangles`` triangles or less
-        than ``min_share`` of the largest component's triangles; unreferenced vertices go too."""
-        if self.n_triangles == 0:
-            return self
+    def triangle_components(self) -> npt.NDArray[np.int64]:
+        """The connected component (triangles sharing vertices) of every triangle, numbered from 0."""
         t = self.triangles
         n = self.n_vertices
         rows = np.concatenate([t[:, 0], t[:, 1]])
         cols = np.concatenate([t[:, 1], t[:, 2]])
         graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
         _, labels = connected_components(graph, directed=False)
-        tri_label = labels[t[:, 0]]
+        out: npt.NDArray[np.int64] = labels[t[:, 0]].astype(np.int64)
+        return out
+
+    def without_small_components(self, min_triangles: int, min_share: float) -> MeshData:
+        """Drops connected components (sharing vertices) with fewer than ``min_triangles`` triangles or less
+        than ``min_share`` of the largest component's triangles; unreferenced vertices go too."""
+        if self.n_triangles == 0:
+            return self
+        tri_label = self.triangle_components()
         counts = np.bincount(tri_label)
         keep_label = (counts >= min_triangles) & (counts >= min_share * counts.max())
         return self.select_triangles(keep_label[tri_label])

@@ -13,6 +13,12 @@ Conventions (both reported, see docs/reconstruction.md):
 - ``normal_consistency``: mean |cos| between each sample's face normal and the normal of the closest face on
   the other mesh, averaged over both directions (1 = perfect).
 
+The truth is its outer surface (``reconstruct.solid.outer_surface``): triangles that lie inside the subject's
+solid - a skinned limb sunk into the body it touches, the eyeballs in the head; 4-5 % of a simulated subject's
+area - are dropped first, because no camera sees them and no reconstruction can hold them (with them, the
+exact surface itself would score a completeness of ~0.07 cm). ``truth_buried_share`` says how much was dropped;
+``outer_truth=False`` measures against every triangle.
+
 Samples: ``n_samples`` points per mesh, area-uniform over triangles, from ``numpy.random.default_rng(seed)``, drawn
 from the meshes in canonical order (the figures do not depend on vertex or triangle order).
 """
@@ -27,6 +33,7 @@ import open3d as o3d
 
 from reconstruct.errors import ReconstructError
 from reconstruct.meshdata import MeshData, tensor
+from reconstruct.solid import outer_surface
 
 F64 = npt.NDArray[np.float64]
 
@@ -81,14 +88,23 @@ class SurfaceQuery:
 
 
 def evaluate(
-    recon: MeshData, truth: MeshData, n_samples: int = DEFAULT_SAMPLES, seed: int = DEFAULT_SEED
+    recon: MeshData,
+    truth: MeshData,
+    n_samples: int = DEFAULT_SAMPLES,
+    seed: int = DEFAULT_SEED,
+    *,
+    outer_truth: bool = True,
 ) -> dict[str, Any]:
-    """All figures of the module docstring for one reconstruction against its ground truth. Both meshes are
-    taken in canonical order first, so the figures depend on the geometry only, not on the order of vertices
-    and triangles (marching cubes' order changes with its threads)."""
+    """All figures of the module docstring for one reconstruction against its ground truth (its outer surface
+    unless ``outer_truth`` is false). Both meshes are taken in canonical order first, so the figures depend on
+    the geometry only, not on the order of vertices and triangles (marching cubes' order changes with its
+    threads)."""
     if recon.n_triangles == 0:
         raise ReconstructError("the reconstruction is empty (no triangles): nothing to evaluate")
     recon, truth = recon.canonical(), truth.canonical()
+    buried_share = 0.0
+    if outer_truth:
+        truth, buried_share = outer_surface(truth)
     p_rec, n_rec = sample_surface(recon, n_samples, seed)
     p_gt, n_gt = sample_surface(truth, n_samples, seed + 1)
     d_rec_gt, n_gt_at_rec = SurfaceQuery(truth).closest(p_rec)
@@ -115,6 +131,7 @@ def evaluate(
         out[f"recall@{t_cm:g}cm"] = rec
         out[f"fscore@{t_cm:g}cm"] = f
     out["completeness@1cm"] = out["recall@1cm"]
+    out["truth_buried_share"] = buried_share
     out["samples"] = n_samples
     out["seed"] = seed
     return out

@@ -18,16 +18,22 @@ surface, which costs more accuracy than the unseen inner surfaces ever could.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import open3d as o3d
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from reconstruct.errors import ReconstructError
-from reconstruct.meshdata import MeshData, tensor
+from reconstruct.meshdata import MeshData
+from reconstruct.solid import OCCUPANCY_RAYS, OccupancyOracle
+
+__all__ = [
+    "OCCUPANCY_RAYS",
+    "OccupancyOracle",
+    "SurfaceSamples",
+    "colour_samples",
+    "occupancy_samples",
+    "sample_surface_bary",
+]
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -36,8 +42,6 @@ I64 = npt.NDArray[np.int64]
 DEFAULT_SIGMAS_M = (0.05, 0.01)
 UNIFORM_RATIO = 1.0 / 16.0
 BOUNDS_PAD_M = 0.1  # the uniform box is the mesh's bounding box grown by this much per side
-OCCUPANCY_RAYS = 5  # random rays voting per point
-MIN_COMPONENT_TRIANGLES = 8  # smaller loose pieces enclose nothing worth labelling
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,56 +72,6 @@ def sample_surface_bary(mesh: MeshData, n: int, rng: np.random.Generator) -> Sur
     points = np.einsum("nk,nkj->nj", bary, tri)
     normals = cross[face] / np.maximum(area2[face], 1e-30)[:, None]
     return SurfaceSamples(points, normals, face, bary)
-
-
-class OccupancyOracle:
-    """Inside/outside of a mesh's solid: the union of its connected components, each labelled by ray parity
-    (``nsamples`` random rays voting). Coordinates are taken relative to the mesh centre (float32 precision)."""
-
-    def __init__(self, mesh: MeshData, nsamples: int = OCCUPANCY_RAYS) -> None:
-        if mesh.n_triangles == 0:
-            raise ReconstructError("cannot label occupancy against an empty mesh (no triangles)")
-        if nsamples < 1 or nsamples % 2 == 0:
-            raise ReconstructError(
-                f"occupancy rays per point must be odd and positive (a vote), got {nsamples}"
-            )
-        self.nsamples = nsamples
-        self.origin = mesh.vertices_m.mean(axis=0)
-        t = mesh.triangles
-        n = mesh.n_vertices
-        graph = coo_matrix(
-            (
-                np.ones(2 * t.shape[0], np.int8),
-                (np.concatenate([t[:, 0], t[:, 1]]), np.concatenate([t[:, 1], t[:, 2]])),
-            ),
-            shape=(n, n),
-        )
-        _, labels = connected_components(graph, directed=False)
-        tri_label = labels[t[:, 0]]
-        self.scenes: list[Any] = []
-        verts = (mesh.vertices_m - self.origin).astype(np.float32)
-        for comp in np.unique(tri_label):
-            tris = t[tri_label == comp]
-            if tris.shape[0] < MIN_COMPONENT_TRIANGLES:
-                continue
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(tensor(verts), tensor(tris.astype(np.uint32)))
-            self.scenes.append(scene)
-        if not self.scenes:
-            raise ReconstructError("the mesh has no closed part large enough to hold an inside")
-
-    @property
-    def n_components(self) -> int:
-        return len(self.scenes)
-
-    def inside(self, points: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.bool_]:
-        """(N, 3) world points -> (N,) inside the solid."""
-        q = tensor((np.asarray(points, np.float64) - self.origin).astype(np.float32))
-        out = np.zeros(q.shape[0], dtype=bool)
-        for scene in self.scenes:
-            occ = scene.compute_occupancy(q, nsamples=self.nsamples).numpy()
-            out |= occ > 0.5
-        return out
 
 
 def _box(mesh: MeshData, bounds: tuple[npt.ArrayLike, npt.ArrayLike] | None) -> tuple[F64, F64]:

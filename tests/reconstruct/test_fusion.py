@@ -66,23 +66,36 @@ def default_metrics(rig: Rig, default_result: FusionResult) -> dict[str, Any]:
 
 
 def test_accuracy_against_ground_truth(default_metrics: dict[str, Any]) -> None:
-    """Measured here: accuracy ~0.29 cm, completeness ~0.36 cm, Chamfer ~0.33 cm, F@1cm ~0.955 (precision ~0.98,
-    recall ~0.93). The issue's goal is Chamfer <= 0.3 cm and F@1cm >= 0.95: the F-score is met on this frame,
-    Chamfer is not; ~15 % of the true surface (top of head and shoulders, soles, inner limbs) is seen by no camera
-    of this rig and is only closed along the carved hull (docs/reconstruction.md)."""
+    """The issue's goal: Chamfer <= 0.3 cm and F@1cm >= 0.95 against the truth's outer surface. Measured here:
+    accuracy 0.264 cm, completeness 0.314, Chamfer 0.289, F@1cm 0.972 (precision 0.989, recall 0.955); 4.3 % of
+    the truth mesh's area lies inside the subject (skinned limbs sunk into the body, the eyeballs) and is not
+    measured (reconstruct/solid.py). ~15 % of the true surface (top of head and shoulders, soles, inner limbs)
+    is seen by no camera of this rig and is only closed along the carved hull (docs/reconstruction.md)."""
     m = default_metrics
-    assert m["accuracy_cm"] < 0.35
-    assert m["chamfer_cm"] < 0.37
-    assert m["precision@1cm"] > 0.96
-    assert m["fscore@1cm"] >= 0.95  # the issue's goal (measured 0.955)
-    assert m["fscore@2cm"] > 0.95
-    assert m["completeness@1cm"] > 0.9
-    assert m["normal_consistency"] > 0.75
+    assert 0.02 < m["truth_buried_share"] < 0.08
+    assert m["chamfer_cm"] <= 0.3  # the issue's goal
+    assert m["fscore@1cm"] >= 0.95  # the issue's goal
+    assert m["accuracy_cm"] < 0.3
+    assert m["precision@1cm"] > 0.97
+    assert m["fscore@2cm"] > 0.97
+    assert m["completeness@1cm"] > 0.93
+    assert m["normal_consistency"] > 0.8
+
+
+def test_relaxing_the_closed_voxels_gains_accuracy(rig: Rig, default_metrics: dict[str, Any]) -> None:
+    """The closing's +-1 voxels put the closed surface on voxel faces with a step where it meets the seen
+    surface; relaxing them (close_smoothing, 5 Jacobi iterations) lets it lie between voxels. Measured here:
+    accuracy 0.292 -> 0.264 cm, completeness unchanged (0.3135 both), normal consistency 0.824 -> 0.834."""
+    assert TSDFParams().close_smoothing == 5
+    off = evaluate(rig.fuse(close_smoothing=0).mesh, rig.truth, n_samples=50_000)
+    assert default_metrics["accuracy_cm"] < off["accuracy_cm"] - 0.015
+    assert default_metrics["completeness_cm"] < off["completeness_cm"] + 0.005
+    assert default_metrics["normal_consistency"] > off["normal_consistency"] + 0.005
 
 
 def test_depth_upsampling_removes_nearest_pixel_rounding(rig: Rig, default_metrics: dict[str, Any]) -> None:
     """Open3D reads each voxel's nearest pixel: at the depth's own resolution that rounding is a systematic error
-    on slanted surfaces. Measured here: accuracy 0.32 -> 0.29 cm, Chamfer 0.35 -> 0.33 cm with 2x upsampling."""
+    on slanted surfaces. Measured here: accuracy 0.30 -> 0.26 cm, Chamfer 0.32 -> 0.29 cm with 2x upsampling."""
     assert TSDFParams().depth_upsample == 2
     nearest = evaluate(rig.fuse(depth_upsample=1).mesh, rig.truth, n_samples=50_000)
     assert default_metrics["accuracy_cm"] < nearest["accuracy_cm"] - 0.02
@@ -171,8 +184,8 @@ def test_open3d_default_weight_threshold_loses_the_surface(rig: Rig, plain_resul
 def test_free_space_carving_closes_unseen_surface(
     rig: Rig, default_metrics: dict[str, Any], plain_result: FusionResult
 ) -> None:
-    """Measured here: completeness 0.53 -> 0.36 cm, recall@1cm 0.85 -> 0.93 against fusion without carving and
-    closing; without the closing (carving only) 0.41 cm."""
+    """Measured here: completeness 0.48 -> 0.31 cm, recall@1cm 0.88 -> 0.96 against fusion without carving and
+    closing; without the closing (carving only) 0.35 cm."""
     plain = evaluate(plain_result.mesh, rig.truth, n_samples=50_000)
     assert default_metrics["completeness_cm"] < plain["completeness_cm"] - 0.1
     assert default_metrics["recall@1cm"] > plain["recall@1cm"] + 0.05
@@ -182,12 +195,12 @@ def test_free_space_carving_closes_unseen_surface(
 
 def test_depth_edge_dropouts_beside_empty_pixels_carve(rig: Rig, default_metrics: dict[str, Any]) -> None:
     """Stereo drops pixels along depth edges: if they said nothing, narrow gaps (arm and torso, the legs) would
-    never be seen empty and the closing would fill them. Measured here: accuracy 0.71 cm with carve_holes_px=0,
-    0.29 with the default 3."""
+    never be seen empty and the closing would fill them. Measured here: accuracy 0.44 cm (Chamfer 0.38) with
+    carve_holes_px=0, 0.26 (0.29) with the default 3."""
     assert TSDFParams().carve_holes_px == 3
     no_holes = evaluate(rig.fuse(carve_holes_px=0).mesh, rig.truth, n_samples=50_000)
-    assert default_metrics["accuracy_cm"] < no_holes["accuracy_cm"] - 0.2
-    assert default_metrics["chamfer_cm"] < no_holes["chamfer_cm"] - 0.1
+    assert default_metrics["accuracy_cm"] < no_holes["accuracy_cm"] - 0.12
+    assert default_metrics["chamfer_cm"] < no_holes["chamfer_cm"] - 0.06
 
 
 def test_vertex_colours_come_from_the_colour_images(rig: Rig, default_result: FusionResult) -> None:
@@ -249,3 +262,62 @@ def test_cameras_missing_from_a_sync_set_are_skipped(rig: Rig) -> None:
     fusion.close()
     assert result.stats["cameras"] == len(rig.cameras) - 1
     assert result.mesh.n_triangles > 10_000
+
+
+def _two_block_grid(
+    offset: tuple[int, int, int], r: int = 4
+) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
+    """A grid with block A at the origin and block B beside it at ``offset``; A observed (weight 1), B not."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=(o3c.SizeVector([1]), o3c.SizeVector([1]), o3c.SizeVector([3])),
+        voxel_size=0.01,
+        block_resolution=r,
+        block_count=16,
+    )
+    keys = np.array([[0, 0, 0], list(offset)], dtype=np.int32)
+    buf, _ = grid.hashmap().activate(o3c.Tensor.from_numpy(keys))
+    idx = buf.numpy().astype(np.int64)
+    for name in ("tsdf", "weight", "color"):
+        grid.attribute(name).numpy()[idx] = 0.0
+    grid.attribute("weight").numpy()[idx[0]] = 1.0
+    return grid, idx, grid.attribute("tsdf").numpy(), grid.attribute("weight").numpy()
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_closed_voxels_relax_towards_their_neighbours_across_block_borders(axis: int) -> None:
+    """Block B (closed: inside, -1) touches block A (seen: +0.5) along one axis. One Jacobi iteration gives B's
+    voxels on the shared face the mean of their 6 neighbours - one of them in A - and leaves the rest of B and all
+    of A as they were; with free B voxels and a negative A, many iterations never take them below the floor."""
+    from reconstruct.fusion import FREE_FLOOR, _close
+
+    r = 4
+    offset = [0, 0, 0]
+    offset[axis] = 1
+    grid, idx, tsdf, weight = _two_block_grid((offset[0], offset[1], offset[2]), r)
+    tsdf[idx[0]] = 0.5
+    active = idx
+    carved = np.zeros((2, r**3), dtype=bool)
+    _close(grid, active, carved, 0.5, True, None, 0.01, 1)
+    a, b = tsdf[idx[0], ..., 0], tsdf[idx[1], ..., 0]  # [z, y, x]
+    np.testing.assert_array_equal(a, 0.5)
+    face = [slice(1, r - 1)] * 3  # interior of the face: 6 neighbours each
+    face[2 - axis] = 0  # B's plane that touches A (arrays are [z, y, x], keys (x, y, z))
+    np.testing.assert_allclose(b[tuple(face)], (0.5 - 5.0) / 6.0, rtol=1e-6)
+    deeper = [slice(1, r - 1)] * 3
+    deeper[2 - axis] = 1
+    np.testing.assert_array_equal(b[tuple(deeper)], -1.0)
+    assert np.all(weight[idx[1]] == 1.5)  # closed voxels count for marching cubes
+
+    grid, idx, tsdf, weight = _two_block_grid((offset[0], offset[1], offset[2]), r)
+    tsdf[idx[0]] = -1.0
+    carved = np.zeros((2, r**3), dtype=bool)
+    carved[1] = True  # B: a camera saw through it
+    _close(grid, idx, carved, 0.5, True, None, 0.01, 50)
+    b = tsdf[idx[1], ..., 0]
+    assert b.min() == pytest.approx(float(FREE_FLOOR)) and b.max() < 1.0
+    np.testing.assert_array_equal(tsdf[idx[0]], -1.0)

@@ -86,3 +86,53 @@ def test_figures_do_not_depend_on_vertex_or_triangle_order() -> None:
     a, b = evaluate(recon, truth, n_samples=20_000), evaluate(shuffled, truth, n_samples=20_000)
     assert a["chamfer_cm"] > 0.05  # not a trivial comparison
     assert a == b
+
+
+def _merged(*meshes: MeshData) -> MeshData:
+    offsets = np.cumsum([0] + [m.n_vertices for m in meshes])
+    return MeshData(
+        np.concatenate([m.vertices_m for m in meshes]),
+        np.concatenate([m.triangles + o for m, o in zip(meshes, offsets[:-1], strict=True)]).astype(np.int32),
+    )
+
+
+def test_truth_surface_buried_inside_the_solid_is_not_measured() -> None:
+    """Two overlapping closed spheres as the truth (a limb sunk into the body, an eyeball in the head): the
+    subject's surface is the union's boundary. The cap of A inside B and the half of B inside A (analytically
+    (2 pi R h + 2 pi r^2) / (4 pi (R^2 + r^2)) = 20.6 % of the area) are dropped from the truth; the union's
+    boundary then scores as the exact surface does, and measured against every triangle it would not."""
+    a = sphere(0.5, 120)
+    b = sphere(0.3, 90)
+    b = MeshData(b.vertices_m + np.array([0.4, 0.0, 0.0]), b.triangles)
+    truth = _merged(a, b)
+    ca = a.vertices_m[a.triangles].mean(axis=1)
+    cb = b.vertices_m[b.triangles].mean(axis=1)
+    outer = _merged(
+        a.select_triangles(np.linalg.norm(ca - [0.4, 0.0, 0.0], axis=1) > 0.3),
+        b.select_triangles(np.linalg.norm(cb, axis=1) > 0.5),
+    )
+    m = evaluate(outer, truth, n_samples=40_000)
+    expected = (2 * np.pi * 0.5 * 0.1 + 2 * np.pi * 0.3**2) / (4 * np.pi * (0.5**2 + 0.3**2))
+    assert m["truth_buried_share"] == pytest.approx(expected, abs=0.01)
+    assert m["completeness_cm"] < 0.05 and m["accuracy_cm"] < 0.01
+    assert m["completeness@1cm"] > 0.99
+    every = evaluate(outer, truth, n_samples=40_000, outer_truth=False)
+    assert every["truth_buried_share"] == 0.0
+    assert every["completeness_cm"] > 1.0  # the buried parts lie up to 10 cm inside
+    assert every["completeness@1cm"] < 0.85
+    # an inside-out part is oriented by its volume first: the same parts are buried
+    flipped = _merged(a, MeshData(b.vertices_m, b.triangles[:, ::-1].copy()))
+    assert evaluate(outer, flipped, n_samples=40_000)["truth_buried_share"] == pytest.approx(
+        m["truth_buried_share"], abs=1e-9
+    )
+
+
+def test_an_open_truth_surface_has_nothing_buried() -> None:
+    """Without a closed part there is no solid to be inside: every triangle is measured."""
+    truth = sphere(0.5, 80)
+    z = truth.vertices_m[truth.triangles].mean(axis=1)[:, 2]
+    open_truth = truth.select_triangles(z < 0.4)
+    inner = sphere(0.3, 80)
+    m = evaluate(open_truth, _merged(open_truth, inner), n_samples=20_000)
+    assert m["truth_buried_share"] == 0.0  # the inner sphere is closed but inside nothing closed
+    assert evaluate(truth, open_truth, n_samples=20_000)["truth_buried_share"] == 0.0
