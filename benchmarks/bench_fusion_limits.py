@@ -9,7 +9,7 @@ On the 4-camera rig's clothed subject (as ``bench_fusion``; one frame; cm):
   the pipeline would make of a perfect depth sensor;
 - ``outliers_exact``: the sensor's depth with only its outliers (pixels more than 2 cm from the exact depth)
   replaced by the exact depth: what a perfect outlier filter could gain at most;
-- ``unseen_share``: the share of the true surface (area samples) that no camera sees: a camera sees a sample if
+- ``unseen_share``: the share of the true (outer) surface (area samples) that no camera sees: a camera sees a sample if
   it is in its image, the first hit of the ray from the camera, and faces it (incidence cos > 0.2);
   ``completeness_unseen_cm`` is the completeness figure's part from those samples (its mean over all samples
   counts them with weight unseen_share);
@@ -37,6 +37,7 @@ from reconstruct.evaluation import gt_mesh_path
 from reconstruct.fusion import TSDFFusion, TSDFParams
 from reconstruct.meshdata import MeshData, read_mesh, tensor
 from reconstruct.metrics import SurfaceQuery, evaluate, sample_surface
+from reconstruct.solid import outer_surface
 from reconstruct.volume import volume_from_rig_config
 
 OUTLIER_MM = 20.0  # a cleaned depth pixel this far from the exact depth is an outlier
@@ -133,7 +134,8 @@ def run() -> dict[str, Any]:
     perfect = fusion.fuse(sync_set).mesh
     fusion.close()
     out["exact_depth"] = {k: round(evaluate(perfect, truth, n_samples=50_000)[k], 4) for k in KEYS}
-    points, normals = sample_surface(truth, 50_000, 1)
+    outer, _ = outer_surface(truth)  # as evaluate measures: the truth's outer surface
+    points, normals = sample_surface(outer, 50_000, 1)
     seen = _seen_by_any(truth, cams, points + 1e-4 * normals, normals)
     dist, _ = SurfaceQuery(sensor).closest(points)
     out["unseen_share"] = round(float((~seen).mean()), 4)

@@ -43,6 +43,8 @@ VARIANTS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("bilateral_px=0", {"bilateral_px": 0}),
     ("depth_upsample=1", {"depth_upsample": 1}),
     ("weight_threshold=1.5", {"weight_threshold": 1.5}),
+    ("close_smoothing=0", {"close_smoothing": 0}),
+    ("close_smoothing=10", {"close_smoothing": 10}),
 )
 
 
