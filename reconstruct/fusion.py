@@ -547,55 +547,49 @@ def _relax_closed(
     """Jacobi iterations on the closed voxels (block ``active[a]``, voxel ``off``): each takes the mean tsdf of
     its 6 neighbours that marching cubes uses (weight above the threshold, across block borders); voxels a
     surface observation reached stay fixed, and ``free`` ones (a camera saw through them) stay at least
-    :data:`FREE_FLOOR`, so the surface never moves into seen-empty space. Works on the active blocks as dense
-    (n, r, r, r) arrays; a block's border voxels take their outer neighbours from its face neighbour blocks."""
+    :data:`FREE_FLOOR`, so the surface never moves into seen-empty space. Only the closed voxels are computed:
+    each one's 6 neighbours are found once as flat indices into the active blocks' voxels (a border voxel's
+    outer neighbour in the face neighbour block, or a zero, unusable voxel where that block is not active),
+    then every iteration is 6 gathers."""
     r = int(grid.attribute("weight").numpy().shape[1])
-    tsdf = _voxels(grid, "tsdf").reshape(-1, r, r, r)  # [block, z, y, x]
-    weight = _voxels(grid, "weight").reshape(-1, r, r, r)
+    r3 = r**3
+    tsdf = _voxels(grid, "tsdf").reshape(-1, r3)
     n = active.size
-    values = tsdf[active]
-    usable = (weight[active] > weight_threshold).astype(np.float32)
-    closed = np.zeros(values.shape, dtype=bool)
-    zyx = (off // (r * r), (off // r) % r, off % r)
-    closed[(a, *zyx)] = True
-    floor = np.full(values.shape, -np.inf, np.float32)
-    floor[(a[free], *(c[free] for c in zyx))] = FREE_FLOOR
-    # each block's face neighbour (its index in ``active``, or n: none) along z, y, x, both ways
+    # the active blocks' voxels, flat, plus one block of zeros standing for a missing neighbour block
+    values = np.zeros((n + 1) * r3, np.float32)
+    values[: n * r3] = tsdf[active].ravel()
+    usable = np.zeros((n + 1) * r3, np.float32)
+    usable[: n * r3] = (_voxels(grid, "weight").reshape(-1, r3)[active] > weight_threshold).ravel()
+    # each block's face neighbour (its index in ``active``, or n: none), per axis (x, y, z) and direction
     keys = grid.hashmap().key_tensor().numpy()[active].astype(np.int64)
     lo = keys.min(axis=0) - 1
     lut = np.full(tuple(keys.max(axis=0) - lo + 2), n, np.int64)
     kz = keys - lo
     lut[kz[:, 0], kz[:, 1], kz[:, 2]] = np.arange(n)
-    nbr = {}
-    for axis in range(3):  # keys are (x, y, z); arrays are [z, y, x]
-        for step in (-1, 1):
-            k = kz.copy()
-            k[:, axis] += step
-            nbr[(2 - axis, step)] = lut[k[:, 0], k[:, 1], k[:, 2]]
-
-    def neighbour_sum(v: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-        """Per voxel, the sum of its 6 neighbours' values (0 where a neighbour block is not active)."""
-        ext = np.concatenate([v, np.zeros((1, r, r, r), np.float32)])  # block n: none (zeros)
-        total = np.zeros_like(v)
-        for ax in (1, 2, 3):
-            lo_, hi_ = [slice(None)] * 4, [slice(None)] * 4
-            lo_[ax], hi_[ax] = slice(0, -1), slice(1, None)
-            total[tuple(hi_)] += v[tuple(lo_)]  # the neighbour below along this axis, inside the block
-            total[tuple(lo_)] += v[tuple(hi_)]  # ... above
-            for step in (-1, 1):  # the border planes, from the face neighbour blocks
-                dst: list[slice | int] = [slice(None)] * 4
-                src: list[slice | int | npt.NDArray[np.int64]] = [slice(None)] * 4
-                dst[ax], src[ax] = (0, r - 1) if step < 0 else (r - 1, 0)
-                src[0] = nbr[(ax - 1, step)]
-                total[tuple(dst)] += ext[tuple(src)]
-        return total
-
-    count = neighbour_sum(usable)
-    move = closed & (count > 0)
+    flat = a * r3 + off  # the closed voxels' indices in ``values``
+    zy, x = np.divmod(off, r)
+    xyz = (x, zy % r, zy // r)  # a voxel's offset is x + r (y + r z)
+    idx = np.empty((6, flat.size), np.int64)  # per closed voxel, its 6 neighbours' indices in ``values``
+    for j, (axis, step) in enumerate((ax, st) for ax in range(3) for st in (-1, 1)):
+        k = kz.copy()
+        k[:, axis] += step
+        block_nbr = lut[k[:, 0], k[:, 1], k[:, 2]]
+        np.add(flat, step * r**axis, out=idx[j])  # inside the block; the border voxels are redone below
+        border = np.flatnonzero(xyz[axis] == (0 if step < 0 else r - 1))
+        wrap = (r - 1) * r**axis * (1 if step < 0 else -1)  # to the far side of the neighbour block
+        idx[j, border] = block_nbr[a[border]] * r3 + off[border] + wrap
+    count = usable[idx].sum(axis=0)
+    move = count > 0
+    inv_count = np.float32(1.0) / np.maximum(count, np.float32(1.0))
+    floor = np.where(free, FREE_FLOOR, np.float32(-np.inf)).astype(np.float32)
+    own_usable = usable[flat]
+    current = values[flat]
+    weighted = values * usable
     for _ in range(iterations):
-        mean = neighbour_sum(values * usable) / np.maximum(count, 1.0)
-        values = np.where(move, np.maximum(mean, floor), values)
-    tsdf[active] = values
+        mean = weighted[idx].sum(axis=0) * inv_count
+        current = np.where(move, np.maximum(mean, floor), current)
+        weighted[flat] = current * own_usable
+    _voxels(grid, "tsdf")[active[a] * r3 + off, 0] = current  # flat, as _close writes them
 
 
 def _nearest_seen_colours(v: F64, t: npt.NDArray[np.int32], colours: U8, unseen: npt.NDArray[np.bool_]) -> U8:
