@@ -582,13 +582,12 @@ def _relax_closed(
     move = count > 0
     inv_count = np.float32(1.0) / np.maximum(count, np.float32(1.0))
     floor = np.where(free, FREE_FLOOR, np.float32(-np.inf)).astype(np.float32)
-    own_usable = usable[flat]
     current = values[flat]
     weighted = values * usable
     for _ in range(iterations):
         mean = weighted[idx].sum(axis=0) * inv_count
         current = np.where(move, np.maximum(mean, floor), current)
-        weighted[flat] = current * own_usable
+        weighted[flat] = current  # closed voxels are usable: _close gave them the threshold + 1
     _voxels(grid, "tsdf")[active[a] * r3 + off, 0] = current  # flat, as _close writes them
 
 

@@ -120,11 +120,14 @@ class MeshData:
         out = self.to_o3d().simplify_quadric_decimation(target_number_of_triangles=int(target_triangles))
         return MeshData.from_o3d(out)
 
-    def surface_area_m2(self) -> float:
+    def face_cross(self) -> F64:
+        """Per triangle (a, b, c), (b - a) x (c - a): the face normal times twice the triangle's area."""
         v, t = self.vertices_m, self.triangles
-        return float(
-            0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1).sum()
-        )
+        out: F64 = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+        return out
+
+    def surface_area_m2(self) -> float:
+        return float(0.5 * np.linalg.norm(self.face_cross(), axis=1).sum())
 
 
 def write_frame_mesh(job_dir: Path, trigger_index: int, mesh: MeshData, mesh_format: str) -> str:

@@ -47,9 +47,7 @@ def sample_surface(mesh: MeshData, n: int, seed: int = DEFAULT_SEED) -> tuple[F6
     v, t = mesh.vertices_m, mesh.triangles
     if mesh.n_triangles == 0:
         raise ReconstructError("cannot sample an empty mesh: the reconstruction has no triangles")
-    e1 = v[t[:, 1]] - v[t[:, 0]]
-    e2 = v[t[:, 2]] - v[t[:, 0]]
-    cross = np.cross(e1, e2)
+    cross = mesh.face_cross()
     area2 = np.linalg.norm(cross, axis=1)
     if not area2.sum() > 0:
         raise ReconstructError("cannot sample a mesh of zero area")

@@ -43,11 +43,11 @@ class OccupancyOracle:
         self.nsamples = nsamples
         self.origin = mesh.vertices_m.mean(axis=0)
         t = mesh.triangles
-        tri_label = mesh.triangle_components()
+        self.triangle_labels = mesh.triangle_components()  # each triangle's connected component
         self.scenes: list[Any] = []
         verts = (mesh.vertices_m - self.origin).astype(np.float32)
-        for comp in np.unique(tri_label):
-            tris = t[tri_label == comp]
+        for comp in np.unique(self.triangle_labels):
+            tris = t[self.triangle_labels == comp]
             if tris.shape[0] < MIN_COMPONENT_TRIANGLES or (closed_only and not _closed(tris)):
                 continue
             scene = o3d.t.geometry.RaycastingScene()
@@ -79,26 +79,24 @@ def _closed(tris: npt.NDArray[np.integer[Any]]) -> bool:
     return bool(np.all(counts == 2))
 
 
-def buried_triangles(mesh: MeshData, oracle: OccupancyOracle | None = None) -> npt.NDArray[np.bool_]:
+def buried_triangles(mesh: MeshData) -> npt.NDArray[np.bool_]:
     """Which triangles lie inside the mesh's solid rather than on its boundary: the centre moved
     :data:`BURIED_OFFSET_M` along the outward face normal is still inside (in another part of the solid).
     Only closed components count as solid; each is oriented by its signed volume first, so an inside-out part
     counts like an outward one."""
-    if mesh.n_triangles == 0:
-        return np.zeros(0, dtype=bool)
+    try:
+        oracle = OccupancyOracle(mesh, closed_only=True)
+    except ReconstructError:  # empty, or nothing closed: nothing can be buried
+        return np.zeros(mesh.n_triangles, dtype=bool)
     v, t = mesh.vertices_m, mesh.triangles
     a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
-    cross = np.cross(b - a, c - a)
+    cross = mesh.face_cross()
     area2 = np.linalg.norm(cross, axis=1)
     normals = cross / np.maximum(area2, 1e-30)[:, None]
-    labels = mesh.triangle_components()
+    labels = oracle.triangle_labels
     signed = np.bincount(labels, weights=np.einsum("ij,ij->i", a, np.cross(b, c)))  # 6 x signed volume
     normals *= np.where(signed[labels] < 0, -1.0, 1.0)[:, None]
     centres = (a + b + c) / 3.0
-    try:
-        oracle = oracle or OccupancyOracle(mesh, closed_only=True)
-    except ReconstructError:  # nothing closed: nothing can be buried
-        return np.zeros(mesh.n_triangles, dtype=bool)
     buried: npt.NDArray[np.bool_] = oracle.inside(centres + BURIED_OFFSET_M * normals) & (area2 > 0)
     return buried
 
@@ -108,7 +106,6 @@ def outer_surface(mesh: MeshData) -> tuple[MeshData, float]:
     buried = buried_triangles(mesh)
     if not buried.any():
         return mesh, 0.0
-    v, t = mesh.vertices_m, mesh.triangles
-    area = np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
+    area = np.linalg.norm(mesh.face_cross(), axis=1)
     share = float(area[buried].sum() / max(area.sum(), 1e-30))
     return mesh.select_triangles(~buried), share

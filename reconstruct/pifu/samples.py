@@ -59,7 +59,7 @@ def sample_surface_bary(mesh: MeshData, n: int, rng: np.random.Generator) -> Sur
     v, t = mesh.vertices_m, mesh.triangles
     if mesh.n_triangles == 0:
         raise ReconstructError("cannot sample an empty mesh (no triangles)")
-    cross = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    cross = mesh.face_cross()
     area2 = np.linalg.norm(cross, axis=1)
     total = float(area2.sum())
     if not total > 0:
