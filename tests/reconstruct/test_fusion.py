@@ -69,8 +69,9 @@ def test_accuracy_against_ground_truth(default_metrics: dict[str, Any]) -> None:
     """The issue's goal: Chamfer <= 0.3 cm and F@1cm >= 0.95 against the truth's outer surface. Measured here:
     accuracy 0.264 cm, completeness 0.314, Chamfer 0.289, F@1cm 0.972 (precision 0.989, recall 0.955); 4.3 % of
     the truth mesh's area lies inside the subject (skinned limbs sunk into the body, the eyeballs) and is not
-    measured (reconstruct/solid.py). ~15 % of the true surface (top of head and shoulders, soles, inner limbs)
-    is seen by no camera of this rig and is only closed along the carved hull (docs/reconstruction.md)."""
+    measured (reconstruct/solid.py). ~12 % of the true outer surface (top of head and shoulders, soles, inner
+    limbs; bench_fusion_limits) is seen by no camera of this rig and is only closed along the carved hull
+    (docs/reconstruction.md)."""
     m = default_metrics
     assert 0.02 < m["truth_buried_share"] < 0.08
     assert m["chamfer_cm"] <= 0.3  # the issue's goal
@@ -300,9 +301,8 @@ def test_closed_voxels_relax_towards_their_neighbours_across_block_borders(axis:
     offset[axis] = 1
     grid, idx, tsdf, weight = _two_block_grid((offset[0], offset[1], offset[2]), r)
     tsdf[idx[0]] = 0.5
-    active = idx
     carved = np.zeros((2, r**3), dtype=bool)
-    _close(grid, active, carved, 0.5, True, None, 0.01, 1)
+    _close(grid, idx, carved, 0.5, True, None, 0.01, 1)
     a, b = tsdf[idx[0], ..., 0], tsdf[idx[1], ..., 0]  # [z, y, x]
     np.testing.assert_array_equal(a, 0.5)
     face = [slice(1, r - 1)] * 3  # interior of the face: 6 neighbours each
