@@ -12,7 +12,7 @@ import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -20,9 +20,9 @@ import numpy.typing as npt
 import open3d as o3d
 import open3d.core as o3c
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.spatial import cKDTree
 
 from capture.records import Frame
+from reconstruct import tsdfkernels
 from reconstruct.background import BackgroundModel
 from reconstruct.cameras import FusionCamera
 from reconstruct.depthfilter import depth_range_3x3, quadric_smooth
@@ -129,6 +129,13 @@ class TSDFParams(BaseModel):
         "towards the mean of their neighbours, seen voxels held fixed and free ones kept positive: the closed "
         "surface meets the seen one without a step and lies between voxels instead of on their faces; 0 = off",
     )
+    engine: Literal["numba", "open3d"] = Field(
+        "numba",
+        description="'numba': compiled kernels (reconstruct/tsdfkernels.py) integrate every camera, carve and "
+        "close in one pass over the voxels, then relax and mesh; 'open3d': Open3D's VoxelBlockGrid integrate "
+        "and marching cubes (the reference: the same TSDF voxel for voxel, ~3x slower on the CPU, "
+        "device-agnostic)",
+    )
     colour: bool = Field(True, description="fuse vertex colours from the colour images")
     min_component_triangles: int = Field(
         300, ge=0, description="drop connected components with fewer triangles"
@@ -162,14 +169,17 @@ class _CameraPrep:
     T_cam_world: o3c.Tensor  # extrinsic (world -> camera)
     R_world_cam: F32
     t_world_cam: F32
+    R_cam_world: F32  # the extrinsic again, for the compiled kernels
+    t_cam_world: F32
+    k_up: F32  # fx, fy, cx, cy of K_up
+    k: F32  # ... of K
 
 
 @dataclass(frozen=True, slots=True)
 class _Prepared:
     cam: _CameraPrep
     depth: U16  # cleaned, on the undistorted canvas (block selection, point clouds)
-    surface_up: U16  # its surface pixels upsampled depth_upsample times (integrated)
-    carve_up: U16 | None  # with carve_free_space: its empty pixels (far_mm) upsampled, the rest 0
+    up: U16  # it upsampled depth_upsample times (integrated): surface depth, far_mm where seen empty, 0 none
     colour: U8 | None
 
 
@@ -231,15 +241,21 @@ class TSDFFusion:
         self._cams: dict[str, _CameraPrep] = {}
         for cam in cameras:
             T = cam.T_world_cam
+            T_inv = np.linalg.inv(T)
             undistort = DepthUndistorter(cam.depth)
+            K_up = upsampled_K(undistort.K, self.params.depth_upsample)
             self._cams[cam.camera_id] = _CameraPrep(
                 cam,
                 undistort,
                 tensor(undistort.K),
-                tensor(upsampled_K(undistort.K, self.params.depth_upsample)),
-                tensor(np.linalg.inv(T)),
+                tensor(K_up),
+                tensor(T_inv),
                 T[:3, :3].astype(np.float32),
                 T[:3, 3].astype(np.float32),
+                np.ascontiguousarray(T_inv[:3, :3], dtype=np.float32),
+                np.ascontiguousarray(T_inv[:3, 3], dtype=np.float32),
+                _fxfycxcy(K_up),
+                _fxfycxcy(undistort.K),
             )
         # computes block coordinates only (its own hash map stays empty)
         self._probe = self._new_grid(16)
@@ -303,13 +319,7 @@ class TSDFFusion:
             colour = cp.undistort.colour(frame.colour_bgr)
         p = self.params
         up = upsample_depth(depth, p.depth_upsample, self.far_mm, p.upsample_jump_rel)
-        if not p.carve_free_space:
-            return _Prepared(cp, depth, up, None, colour)
-        far = np.uint16(self.far_mm)
-        is_far = up == far
-        return _Prepared(
-            cp, depth, np.where(is_far, np.uint16(0), up), np.where(is_far, far, np.uint16(0)), colour
-        )
+        return _Prepared(cp, depth, up, colour)
 
     def close(self) -> None:
         self._threads.shutdown(wait=False)
@@ -396,44 +406,20 @@ class TSDFFusion:
             for prep in inputs
         ]
         coords = [b.numpy() for b in block_sets]
-        union = np.unique(np.concatenate(coords, axis=0), axis=0)
+        union, inverse = np.unique(np.concatenate(coords, axis=0), axis=0, return_inverse=True)
         n_blocks = int(union.shape[0])
-        grid = self._grid_for(union)
         use_colour = all(prep.colour is not None for prep in inputs)
-        carved = None
-        if p.carve_free_space and n_blocks:
-            union_t = o3c.Tensor.from_numpy(union)
-            far_limit = (self.far_mm + 1) / 1000.0
-            for prep in inputs:
-                assert prep.carve_up is not None
-                cp = prep.cam
-                grid.integrate(
-                    union_t, _image(prep.carve_up), cp.K_up, cp.T_cam_world, 1000.0, far_limit, trunc
-                )
-            carved = _take_weights(grid)  # (active buffer indices, voxels seen empty)
-        for prep, blocks in zip(inputs, block_sets, strict=True):
-            cp = prep.cam
-            dimg = _image(prep.surface_up)
-            if use_colour:
-                assert prep.colour is not None
-                cimg = _image(prep.colour)
-                grid.integrate(
-                    blocks, dimg, cimg, cp.K_up, cp.K, cp.T_cam_world, 1000.0, p.depth_max_m, trunc
-                )
-            else:
-                grid.integrate(blocks, dimg, cp.K_up, cp.T_cam_world, 1000.0, p.depth_max_m, trunc)
-        if carved is not None:
-            _close(
-                grid,
-                *carved,
-                p.weight_threshold,
-                p.fill_unobserved,
-                self._fill_bounds,
-                p.voxel_size_m,
-                p.close_smoothing,
-            )
-        t2 = time.perf_counter()
-        mesh = _mesh_from_grid(grid, p.weight_threshold, use_colour)
+        if p.engine == "numba":
+            in_view = np.zeros((n_blocks, len(inputs)), dtype=bool)
+            start = 0
+            for c, cc in enumerate(coords):
+                in_view[inverse.ravel()[start : start + len(cc)], c] = True
+                start += len(cc)
+            mesh, t2 = self._fuse_numba(inputs, union.astype(np.int32), in_view, use_colour)
+        else:
+            grid = self._integrate_open3d(inputs, block_sets, union, use_colour)
+            t2 = time.perf_counter()
+            mesh = _mesh_from_grid(grid, p.weight_threshold, use_colour)
         t3 = time.perf_counter()
         n_raw = mesh.n_triangles
         if p.min_component_triangles > 0 or p.min_component_share > 0:
@@ -454,6 +440,120 @@ class TSDFFusion:
         }
         log.debug("fused %d cameras: %s", len(inputs), stats)
         return FusionResult(mesh, points, rgb, timings, stats)
+
+    def _fuse_numba(
+        self,
+        inputs: list[_Prepared],
+        keys: npt.NDArray[np.int32],
+        in_view: npt.NDArray[np.bool_],
+        use_colour: bool,
+    ) -> tuple[MeshData, float]:
+        """Integration, carving, closing and relaxing with the compiled kernels; the mesh and the time the
+        integration stage ended."""
+        p = self.params
+        r = p.block_resolution
+        n = int(keys.shape[0])
+        depth = _stack([prep.up for prep in inputs])
+        sizes = np.array([prep.up.shape[:2] for prep in inputs], np.int32)
+        if use_colour:
+            colours = [prep.colour for prep in inputs if prep.colour is not None]
+            colour = _stack(colours)
+            colour_sizes = np.array([c.shape[:2] for c in colours], np.int32)
+        else:
+            colour = np.zeros((len(inputs), 0, 0, 3), np.uint8)
+            colour_sizes = np.zeros((len(inputs), 2), np.int32)
+        vol = self._fill_bounds
+        if vol is None:
+            fill_xy_r2 = np.array([0.0, 0.0, np.inf], np.float32)
+            fill_z = np.array([-np.inf, np.inf], np.float32)
+        else:
+            fill_xy_r2 = np.array([vol.centre_m[0], vol.centre_m[1], vol.radius_m**2], np.float32)
+            fill_z = np.array([vol.z_min_m, vol.z_max_m], np.float32)
+        tsdf = np.empty((n, r**3), np.float32)
+        weight = np.empty((n, r**3), np.float32)
+        rgb = np.empty((n, r**3, 3), np.float32)
+        state = np.empty((n, r**3), np.uint8)
+        tsdfkernels.integrate(
+            keys,
+            r,
+            p.voxel_size_m,
+            in_view,
+            np.stack([prep.cam.R_cam_world for prep in inputs]),
+            np.stack([prep.cam.t_cam_world for prep in inputs]),
+            np.stack([prep.cam.k_up for prep in inputs]),
+            np.stack([prep.cam.k for prep in inputs]),
+            depth,
+            sizes,
+            colour,
+            colour_sizes,
+            self.far_mm,
+            p.depth_max_m,
+            p.trunc_voxels * p.voxel_size_m,
+            p.carve_free_space,
+            p.fill_unobserved,
+            fill_xy_r2,
+            fill_z,
+            p.weight_threshold + 1.0,
+            CLOSED_COLOUR,
+            tsdf,
+            weight,
+            rgb,
+            state,
+        )
+        neighbours = tsdfkernels.block_neighbours(keys)
+        if p.carve_free_space and p.close_smoothing > 0:
+            tsdfkernels.relax(
+                neighbours, r, tsdf, weight, state, p.weight_threshold, float(FREE_FLOOR), p.close_smoothing
+            )
+        t_end = time.perf_counter()
+        v, t, raw = tsdfkernels.marching_cubes(
+            keys, neighbours, r, p.voxel_size_m, tsdf, weight, rgb, p.weight_threshold
+        )
+        return _mesh_data(v, t, raw / np.float32(255.0) if use_colour else None), t_end
+
+    def _integrate_open3d(
+        self,
+        inputs: list[_Prepared],
+        block_sets: list[o3c.Tensor],
+        union: npt.NDArray[np.int32],
+        use_colour: bool,
+    ) -> o3d.t.geometry.VoxelBlockGrid:
+        """Integration, carving, closing and relaxing on Open3D's VoxelBlockGrid (``engine: open3d``)."""
+        p = self.params
+        trunc = p.trunc_voxels
+        grid = self._grid_for(union)
+        far = np.uint16(self.far_mm)
+        carved = None
+        if p.carve_free_space and union.shape[0]:
+            union_t = o3c.Tensor.from_numpy(union)
+            far_limit = (self.far_mm + 1) / 1000.0
+            for prep in inputs:
+                cp = prep.cam
+                carve = np.where(prep.up == far, far, np.uint16(0))
+                grid.integrate(union_t, _image(carve), cp.K_up, cp.T_cam_world, 1000.0, far_limit, trunc)
+            carved = _take_weights(grid)  # (active buffer indices, voxels seen empty)
+        for prep, blocks in zip(inputs, block_sets, strict=True):
+            cp = prep.cam
+            dimg = _image(np.where(prep.up == far, np.uint16(0), prep.up))
+            if use_colour:
+                assert prep.colour is not None
+                cimg = _image(prep.colour)
+                grid.integrate(
+                    blocks, dimg, cimg, cp.K_up, cp.K, cp.T_cam_world, 1000.0, p.depth_max_m, trunc
+                )
+            else:
+                grid.integrate(blocks, dimg, cp.K_up, cp.T_cam_world, 1000.0, p.depth_max_m, trunc)
+        if carved is not None:
+            _close(
+                grid,
+                *carved,
+                p.weight_threshold,
+                p.fill_unobserved,
+                self._fill_bounds,
+                p.voxel_size_m,
+                p.close_smoothing,
+            )
+        return grid
 
     def _points(self, inputs: list[_Prepared]) -> tuple[F64, U8 | None]:
         pts, cols = [], []
@@ -591,38 +691,41 @@ def _relax_closed(
     _voxels(grid, "tsdf")[active[a] * r3 + off, 0] = current  # flat, as _close writes them
 
 
-def _nearest_seen_colours(v: F64, t: npt.NDArray[np.int32], colours: U8, unseen: npt.NDArray[np.bool_]) -> U8:
-    """Colours for the ``unseen`` vertices: those of the nearest seen vertex on the border of the unseen patches
-    (seen vertices of triangles that have unseen ones too), taken in coordinate order so that ties do not
-    depend on marching cubes' thread-dependent vertex order. Grey if no vertex was seen."""
-    tri = np.take(unseen, t)
-    mixed = tri.any(axis=1) & ~tri.all(axis=1)
-    border = np.zeros(unseen.shape, dtype=bool)
-    border[t[mixed][~tri[mixed]]] = True
-    src = np.flatnonzero(border) if border.any() else np.flatnonzero(~unseen)
-    if src.size == 0:
-        return np.full((int(unseen.sum()), 3), 128, np.uint8)
-    src = src[np.lexsort((v[src, 2], v[src, 1], v[src, 0]))]
-    _, nearest = cKDTree(v[src], balanced_tree=False, compact_nodes=False).query(v[unseen], workers=-1)
-    out: U8 = colours[src[nearest]]
+def _fxfycxcy(K: F64) -> F32:
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
+
+
+def _stack(images: list[npt.NDArray[Any]]) -> npt.NDArray[Any]:
+    """Images of one dtype in one (C, H, W, ...) array, padded with zeros to the largest."""
+    if all(im.shape == images[0].shape for im in images):
+        return np.stack(images)
+    h = max(im.shape[0] for im in images)
+    w = max(im.shape[1] for im in images)
+    out = np.zeros((len(images), h, w, *images[0].shape[2:]), images[0].dtype)
+    for i, im in enumerate(images):
+        out[i, : im.shape[0], : im.shape[1]] = im
     return out
 
 
 def _mesh_from_grid(grid: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float, colour: bool) -> MeshData:
     tm = grid.extract_triangle_mesh(weight_threshold=weight_threshold)
     if "positions" not in tm.vertex or tm.vertex.positions.shape[0] == 0:
-        return MeshData(
-            np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8) if colour else None
-        )
+        return _mesh_data(np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3)) if colour else None)
     v = tm.vertex.positions.numpy().astype(np.float64)
     t = tm.triangle.indices.numpy().astype(np.int32)
+    raw = tm.vertex.colors.numpy() if colour and "colors" in tm.vertex else None
+    return _mesh_data(v, t, raw)
+
+
+def _mesh_data(v: F64, t: npt.NDArray[np.int32], raw: npt.NDArray[np.floating[Any]] | None) -> MeshData:
+    """The mesh from marching cubes' output; ``raw`` vertex colours in [0, 1], negative next to voxels only
+    the closing decided (:data:`CLOSED_COLOUR`)."""
     colours = None
-    if colour and "colors" in tm.vertex:
-        raw = tm.vertex.colors.numpy()
+    if raw is not None:
         colours = np.clip(np.round(raw * 255.0), 0, 255).astype(np.uint8)
         # vertices next to voxels only the closing decided carry the sentinel: they take the colour of the
         # nearest vertex a camera saw
-        unseen = (raw < -1e-3).any(axis=1)
+        unseen = np.asarray((raw < -1e-3).any(axis=1), dtype=bool)
         if unseen.any():
-            colours[unseen] = _nearest_seen_colours(v, t, colours, unseen)
+            tsdfkernels.fill_unseen_colours(v, np.ascontiguousarray(t, np.int32), colours, unseen)
     return MeshData(v, t, colours)

@@ -6,13 +6,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numba as nb
 import numpy as np
 import numpy.typing as npt
 import open3d as o3d
 import open3d.core as o3c
 import trimesh
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from capture.manifest import atomic_write_bytes
 from reconstruct.errors import ReconstructError
@@ -85,14 +84,10 @@ class MeshData:
         return MeshData(v[order], t.astype(np.int32), colours)
 
     def triangle_components(self) -> npt.NDArray[np.int64]:
-        """The connected component (triangles sharing vertices) of every triangle, numbered from 0."""
-        t = self.triangles
-        n = self.n_vertices
-        rows = np.concatenate([t[:, 0], t[:, 1]])
-        cols = np.concatenate([t[:, 1], t[:, 2]])
-        graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
-        _, labels = connected_components(graph, directed=False)
-        out: npt.NDArray[np.int64] = labels[t[:, 0]].astype(np.int64)
+        """The connected component (triangles sharing vertices) of every triangle, numbered from 0 in the order
+        of their lowest vertex index."""
+        labels = _vertex_components(np.ascontiguousarray(self.triangles, dtype=np.int32), self.n_vertices)
+        out: npt.NDArray[np.int64] = labels[self.triangles[:, 0]]
         return out
 
     def without_small_components(self, min_triangles: int, min_share: float) -> MeshData:
@@ -106,12 +101,10 @@ class MeshData:
         return self.select_triangles(keep_label[tri_label])
 
     def select_triangles(self, mask: npt.NDArray[np.bool_]) -> MeshData:
-        t = self.triangles[mask]
-        used = np.zeros(self.n_vertices, dtype=bool)
-        used[t.ravel()] = True
-        remap = np.cumsum(used) - 1
-        colours = None if self.colours_rgb is None else self.colours_rgb[used]
-        return MeshData(self.vertices_m[used], remap[t].astype(np.int32), colours)
+        """The triangles where ``mask`` holds, and the vertices they use (in their order)."""
+        t, kept = _select(np.ascontiguousarray(self.triangles, dtype=np.int32), mask, self.n_vertices)
+        colours = None if self.colours_rgb is None else np.take(self.colours_rgb, kept, axis=0)
+        return MeshData(np.take(self.vertices_m, kept, axis=0), t, colours)
 
     def decimated(self, target_triangles: int) -> MeshData:
         """Quadric decimation (Open3D) to about ``target_triangles``; colours follow."""
@@ -128,6 +121,69 @@ class MeshData:
 
     def surface_area_m2(self) -> float:
         return float(0.5 * np.linalg.norm(self.face_cross(), axis=1).sum())
+
+
+@nb.njit(cache=True)
+def _vertex_components(triangles: I32, n_vertices: int) -> npt.NDArray[np.int64]:
+    """Connected components of the vertices joined by triangle edges (union-find with path halving); labels
+    numbered from 0 in the order of each component's lowest vertex (scipy's connected_components order)."""
+    parent = np.arange(n_vertices)
+    for i in range(triangles.shape[0]):
+        for j in range(2):
+            a = triangles[i, j]
+            b = triangles[i, j + 1]
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            while parent[b] != b:
+                parent[b] = parent[parent[b]]
+                b = parent[b]
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+    labels = np.empty(n_vertices, np.int64)
+    count = 0
+    for v in range(n_vertices):
+        root = v
+        while parent[root] != root:
+            root = parent[root]
+        if root == v:
+            labels[v] = count
+            count += 1
+        else:
+            labels[v] = labels[root]  # the root is the component's lowest vertex: labelled already
+    return labels
+
+
+@nb.njit(cache=True)
+def _select(
+    triangles: I32, mask: npt.NDArray[np.bool_], n_vertices: int
+) -> tuple[I32, npt.NDArray[np.int64]]:
+    """The masked triangles renumbered onto the vertices they use, and those vertices' old indices (in order)."""
+    new_index = np.full(n_vertices, -1, np.int32)
+    m = 0
+    for i in range(triangles.shape[0]):
+        if mask[i]:
+            m += 1
+            for j in range(3):
+                new_index[triangles[i, j]] = 0
+    kept = np.empty(n_vertices, np.int64)
+    k = 0
+    for v in range(n_vertices):
+        if new_index[v] == 0:
+            new_index[v] = k
+            kept[k] = v
+            k += 1
+    out = np.empty((m, 3), np.int32)
+    m = 0
+    for i in range(triangles.shape[0]):
+        if mask[i]:
+            for j in range(3):
+                out[m, j] = new_index[triangles[i, j]]
+            m += 1
+    return out, kept[:k]
 
 
 def write_frame_mesh(job_dir: Path, trigger_index: int, mesh: MeshData, mesh_format: str) -> str:

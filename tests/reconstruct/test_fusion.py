@@ -321,3 +321,35 @@ def test_closed_voxels_relax_towards_their_neighbours_across_block_borders(axis:
     b = tsdf[idx[1], ..., 0]
     assert b.min() == pytest.approx(float(FREE_FLOOR)) and b.max() < 1.0
     np.testing.assert_array_equal(tsdf[idx[0]], -1.0)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {},
+        {"close_smoothing": 0},
+        {"carve_free_space": False, "fill_unobserved": False},
+        {"depth_upsample": 1},
+    ],
+    ids=["defaults", "no-relaxing", "no-carving", "no-upsampling"],
+)
+def test_compiled_engine_is_open3d_voxel_for_voxel(rig: Rig, params: dict[str, Any]) -> None:
+    """engine 'numba' (one pass over the voxels for every camera, carving and closing) and engine 'open3d'
+    (VoxelBlockGrid integrate per camera, the closing in NumPy, Open3D's marching cubes) build the same TSDF:
+    the same vertices to float rounding, the same number of triangles (the two marching cubes tables
+    triangulate a cube's polygon differently, so triangles are not compared one by one), the same colours
+    where a camera saw them."""
+    from scipy.spatial import cKDTree
+
+    fast = rig.fuse(engine="numba", **params).mesh
+    ref = rig.fuse(engine="open3d", **params).mesh
+    assert fast.n_vertices == ref.n_vertices > 50_000
+    assert fast.n_triangles == ref.n_triangles
+    d, j = cKDTree(ref.vertices_m).query(fast.vertices_m)
+    assert d.max() < 1e-6
+    assert np.unique(j).size == ref.n_vertices
+    assert fast.colours_rgb is not None and ref.colours_rgb is not None
+    diff = np.abs(fast.colours_rgb.astype(int) - ref.colours_rgb[j]).max(axis=1)
+    # all but the closing's patches (~14 % of the vertices): their colour comes along the mesh's edges, which
+    # the two tables' different diagonals change for about one in ten of them
+    assert np.mean(diff <= 1) > 0.97
