@@ -9,13 +9,17 @@ default depth noise, 640x400 aligned depth) and voxel size (4, 6, 10 mm), in one
   voxel reads its nearest pixel's depth, the rounding the default 2x upsampling removes);
 - ``tsdf_quadric``: the defaults plus the optional quadric depth smoothing (5 px radius, sigma 3 px);
 - ``tsdf_plain``: the defaults without carving/closing (each camera integrates only its own blocks);
+- ``tsdf_open3d``: the defaults on ``engine: open3d`` (Open3D's VoxelBlockGrid integrate per camera, the
+  closing in NumPy, Open3D's marching cubes): the same TSDF as the default compiled engine, the in-run baseline
+  of its speed-up;
 - ``legacy``: the baseline, Open3D's legacy ``UniformTSDFVolume`` (a dense cube of 1.9 m around the subject;
   the legacy ScalableTSDFVolume returns empty volumes in this Open3D), fed the same cleaned depth and colour;
   it times integration + marching cubes only, so compare it with ``*_integrate_mesh_ms`` of ours. Skipped at
   4 mm (a 2 GB dense grid).
 
-Times are medians of ``repeats`` runs after one warm-up; frames per second = 1 / median. The machine is shared
-(load average printed): compare ratios from one run, not absolute times across runs.
+Times are medians of ``repeats`` runs after one warm-up (``*_min_ms``: the fastest of them); frames per second
+= 1 / median. The machine is shared (load average printed; its hypervisor takes CPU time from it at random):
+compare ratios from one run, not absolute times across runs.
 """
 
 from __future__ import annotations
@@ -65,14 +69,18 @@ def make_takes(
     return root / f"{rig_name}-subject", root / f"{rig_name}-empty"
 
 
-def _median_ms(fn: Any, repeats: int) -> tuple[float, Any]:
-    fn()  # warm-up
+def _median_ms(fn: Any, repeats: int, times_ms: list[float] | None = None) -> tuple[float, Any]:
+    """Median wall time (ms) of ``repeats`` calls after a warm-up, and the last result; every time is appended
+    to ``times_ms`` if given."""
+    fn()  # warm-up (and the kernels' compilation or cache load)
     times, last = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
         last = fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times)), last
+        times.append(1e3 * (time.perf_counter() - t0))
+    if times_ms is not None:
+        times_ms.extend(times)
+    return float(np.median(times)), last
 
 
 def _legacy(
@@ -120,9 +128,12 @@ def _rig_figures(subject: Path, empty: Path, repeats: int) -> dict[str, Any]:
             ("tsdf_nearest", {"depth_upsample": 1}),
             ("tsdf_quadric", {"quadric_radius_px": 5, "quadric_sigma_px": 3.0}),
             ("tsdf_plain", {"carve_free_space": False, "fill_unobserved": False}),
+            ("tsdf_open3d", {"engine": "open3d"}),
         ):
             fusion = TSDFFusion(cams, TSDFParams(voxel_size_m=vox_mm / 1000.0, **extra), volume, background)
-            total_ms, result = _median_ms(lambda f=fusion: f.fuse(sync_set), repeats)
+            times: list[float] = []
+            total_ms, result = _median_ms(lambda f=fusion: f.fuse(sync_set), repeats, times)
+            row[f"{name}_min_ms"] = round(min(times), 1)
             stages: dict[str, list[float]] = {k: [] for k in result.timings_s}
             for _ in range(repeats):
                 r = fusion.fuse(sync_set)
@@ -178,6 +189,17 @@ def run(repeats: int = 5) -> dict[str, Any]:
     result["load_average_end"] = os.getloadavg()
     four = result["sim-4cam"]["6mm"]
     result["goal_4cam_6mm_le_100ms"] = {
-        k: four[k] for k in ("tsdf_ms", "tsdf_nearest_ms", "tsdf_quadric_ms", "tsdf_plain_ms")
+        k: four[k]
+        for k in (
+            "tsdf_ms",
+            "tsdf_min_ms",
+            "tsdf_nearest_ms",
+            "tsdf_quadric_ms",
+            "tsdf_plain_ms",
+            "tsdf_open3d_ms",
+        )
     }
+    result["goal_4cam_6mm_le_100ms"]["speedup_vs_open3d_engine"] = round(
+        four["tsdf_open3d_ms"] / four["tsdf_ms"], 2
+    )
     return result

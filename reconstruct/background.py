@@ -38,22 +38,27 @@ class BackgroundModel:
     ) -> npt.NDArray[np.bool_]:
         """Pixels of ``depth_mm`` (undistorted) that are nearer than the background by more than the margin
         (``max(margin_mm, margin_rel * depth)``); pixels with no background estimate count as foreground."""
+        bg = self.depth_for(camera_id, depth_mm.shape)
+        d = depth_mm.astype(np.float32)
+        b = bg.astype(np.float32)
+        margin = np.maximum(np.float32(margin_mm), np.float32(margin_rel) * b)
+        fg: npt.NDArray[np.bool_] = (b == 0) | (d < b - margin)
+        return fg
+
+    def depth_for(self, camera_id: str, shape: tuple[int, ...]) -> U16:
+        """The background depth of ``camera_id`` for undistorted frames of ``shape`` (h, w)."""
         bg = self.depth_mm.get(camera_id)
         if bg is None:
             raise ReconstructError(
                 f"background model (from take {self.source_take}) has no camera {camera_id!r}: "
                 "record the empty-stage take with every camera of the rig"
             )
-        if bg.shape != depth_mm.shape:
+        if bg.shape != shape:
             raise ReconstructError(
                 f"background of {camera_id} is {bg.shape[1]}x{bg.shape[0]}, frames are "
-                f"{depth_mm.shape[1]}x{depth_mm.shape[0]}: record the empty stage at the same depth resolution"
+                f"{shape[1]}x{shape[0]}: record the empty stage at the same depth resolution"
             )
-        d = depth_mm.astype(np.float32)
-        b = bg.astype(np.float32)
-        margin = np.maximum(np.float32(margin_mm), np.float32(margin_rel) * b)
-        fg: npt.NDArray[np.bool_] = (b == 0) | (d < b - margin)
-        return fg
+        return bg
 
     def save(self, path: Path) -> None:
         buf = io.BytesIO()

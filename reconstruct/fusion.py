@@ -22,7 +22,7 @@ import open3d.core as o3c
 from pydantic import BaseModel, ConfigDict, Field
 
 from capture.records import Frame
-from reconstruct import tsdfkernels
+from reconstruct import depthkernels, tsdfkernels
 from reconstruct.background import BackgroundModel
 from reconstruct.cameras import FusionCamera
 from reconstruct.depthfilter import depth_range_3x3, quadric_smooth
@@ -197,29 +197,12 @@ def upsampled_K(K: F64, factor: int) -> F64:
 
 
 def upsample_depth(depth: U16, factor: int, far_mm: int, jump_rel: float) -> U16:
-    """Cleaned depth (0 = none, ``far_mm`` = known empty) resized ``factor`` times: bilinear where a pixel's
-    whole 3x3 neighbourhood is surface with a depth range within ``jump_rel`` of its depth, nearest elsewhere
-    (edges, holes and empty pixels keep their values: interpolation makes no flying pixels)."""
+    """Cleaned depth (0 = none, ``far_mm`` = known empty) resized ``factor`` times per axis: bilinear where a
+    pixel's whole 3x3 neighbourhood is surface with a depth range within ``jump_rel`` of its depth, nearest
+    elsewhere (edges, holes and empty pixels keep their values: interpolation makes no flying pixels)."""
     if factor == 1:
         return depth
-    h, w = depth.shape
-    out = np.asarray(cv2.resize(depth, (factor * w, factor * h), interpolation=cv2.INTER_NEAREST), np.uint16)
-    d = depth.astype(np.float32)
-    surface = (depth > 0) & (depth < far_mm)
-    whole = cv2.erode(surface.view(np.uint8), np.ones((3, 3), np.uint8)) > 0  # all 3x3 neighbours surface
-    smooth = whole & (depth_range_3x3(d, surface) <= np.float32(jump_rel) * d)
-    rows = np.flatnonzero(smooth.any(axis=1))
-    cols = np.flatnonzero(smooth.any(axis=0))
-    if rows.size == 0:
-        return out
-    # only the box around the smooth pixels (and the neighbours their interpolation reads) is resampled
-    r0, r1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, h)
-    c0, c1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, w)
-    size = (factor * (c1 - c0), factor * (r1 - r0))
-    lin = cv2.resize(d[r0:r1, c0:c1], size, interpolation=cv2.INTER_LINEAR)
-    where = cv2.resize(smooth[r0:r1, c0:c1].view(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-    box = out[factor * r0 : factor * r1, factor * c0 : factor * c1]
-    np.copyto(box, (lin + np.float32(0.5)).astype(np.uint16), where=where)
+    out: U16 = depthkernels.upsample(np.ascontiguousarray(depth), int(factor), int(far_mm), float(jump_rel))
     return out
 
 
@@ -262,6 +245,14 @@ class TSDFFusion:
         # closing fills down to the floor (z = 0) even where the depth is cut higher (the floor cut): feet stand on it
         self._fill_bounds = (
             None if volume is None else volume.model_copy(update={"z_min_m": min(volume.z_min_m, 0.0)})
+        )
+        self._volume_params = (
+            np.zeros(0, np.float32)
+            if volume is None
+            else np.array(
+                [volume.centre_m[0], volume.centre_m[1], volume.radius_m**2, volume.z_min_m, volume.z_max_m],
+                np.float32,
+            )
         )
         self._grid: o3d.t.geometry.VoxelBlockGrid | None = None  # reused from frame to frame (_grid_for)
         self._grid_capacity = 0
@@ -341,19 +332,20 @@ class TSDFFusion:
                 f"{cp.camera.depth.width}x{cp.camera.depth.height}: use the calibration of this take"
             )
         d = cp.undistort.depth(depth_mm)
-        measured = d > 0
-        empty = np.zeros(d.shape, dtype=bool)
+        bg = _NO_BACKGROUND
         if self.background is not None:
-            fg = self.background.foreground(camera_id, d, p.background_margin_mm, p.background_margin_rel)
-            empty |= measured & ~fg
-        if self.volume is not None:
-            rows, cols = np.nonzero(measured & ~empty)
-            z = d[rows, cols].astype(np.float32) * np.float32(1e-3)
-            pc = np.stack([cp.undistort.ray_x[rows, cols] * z, cp.undistort.ray_y[rows, cols] * z, z], axis=1)
-            outside = ~self.volume.contains(pc @ cp.R_world_cam.T + cp.t_world_cam)
-            empty[rows[outside], cols[outside]] = True
-        valid = measured & ~empty
-        df = np.where(valid, d, 0).astype(np.float32)
+            bg = self.background.depth_for(camera_id, d.shape)
+        df, valid, empty = depthkernels.cut_depth(
+            np.ascontiguousarray(d),
+            bg,
+            p.background_margin_mm,
+            p.background_margin_rel,
+            cp.undistort.ray_x,
+            cp.undistort.ray_y,
+            cp.R_world_cam,
+            cp.t_world_cam,
+            self._volume_params,
+        )
         if p.edge_jump_rel > 0:
             valid &= depth_range_3x3(df, valid) <= np.float32(p.edge_jump_rel) * df
         if p.bilateral_px > 0:
@@ -570,6 +562,8 @@ class TSDFFusion:
         rgb = np.concatenate(cols).astype(np.uint8) if cols and len(cols) == len(pts) else None
         return points, rgb
 
+
+_NO_BACKGROUND = np.zeros((0, 0), np.uint16)
 
 # colour of voxels the closing decided: marks the vertices next to them (_mesh_from_grid)
 CLOSED_COLOUR = -1000.0

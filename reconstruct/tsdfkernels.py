@@ -192,80 +192,85 @@ def integrate(
     chmax = colour_sizes[:, 0].astype(np.float32) - one
     cw = np.float32(closed_weight)
     cc = np.float32(closed_colour)
+    r2 = r * r
     for b in nb.prange(n):
-        for v in range(r * r * r):
-            x = np.float32(keys[b, 0] * r + v % r) * vs
-            y = np.float32(keys[b, 1] * r + (v // r) % r) * vs
-            z = np.float32(keys[b, 2] * r + v // (r * r)) * vs
-            ts = np.float32(0.0)
-            w = np.float32(0.0)
-            c0 = np.float32(0.0)
-            c1 = np.float32(0.0)
-            c2 = np.float32(0.0)
-            free = False
-            for c in range(n_cams):
-                zc = R[c, 2, 0] * x + R[c, 2, 1] * y + R[c, 2, 2] * z + t[c, 2]
-                if zc <= 0:
-                    continue
-                xc = R[c, 0, 0] * x + R[c, 0, 1] * y + R[c, 0, 2] * z + t[c, 0]
-                yc = R[c, 1, 0] * x + R[c, 1, 1] * y + R[c, 1, 2] * z + t[c, 1]
-                u = K_depth[c, 0] * xc / zc + K_depth[c, 2]
-                vv = K_depth[c, 1] * yc / zc + K_depth[c, 3]
-                if not (u >= 0 and vv >= 0 and u <= wmax[c] and vv <= hmax[c]):
-                    continue
-                ui = int(u)
-                vi = int(vv)
-                d_mm = depth[c, vi, ui]
-                if d_mm == 0:
-                    continue
-                if d_mm == far:
-                    free = True
-                    continue
-                if not in_view[b, c]:
-                    continue
-                d = np.float32(d_mm) / np.float32(1000.0)
-                sdf = d - zc
-                if d > dmax or sdf < -trunc:
-                    continue
-                if sdf > trunc:
-                    sdf = trunc
-                sdf = sdf / trunc
-                inv = one / (w + one)
-                ts = (w * ts + sdf) * inv
-                if with_colour:
-                    # Open3D: unproject (ui, vi) at depth 1 with the depth K, project with the colour K, round
-                    xn = (np.float32(ui) - K_depth[c, 2]) / K_depth[c, 0]
-                    yn = (np.float32(vi) - K_depth[c, 3]) / K_depth[c, 1]
-                    uf = K_colour[c, 0] * xn + K_colour[c, 2]
-                    vf = K_colour[c, 1] * yn + K_colour[c, 3]
-                    if uf >= 0 and vf >= 0 and uf <= cwmax[c] and vf <= chmax[c]:
-                        uc = int(uf + np.float32(0.5))  # C's round() for uf >= 0
-                        vc = int(vf + np.float32(0.5))
-                        c0 = (w * c0 + np.float32(colour[c, vc, uc, 0])) * inv
-                        c1 = (w * c1 + np.float32(colour[c, vc, uc, 1])) * inv
-                        c2 = (w * c2 + np.float32(colour[c, vc, uc, 2])) * inv
-                w += one
-            state = np.uint8(1) if w > 0 else np.uint8(0)
-            if w == 0 and carve:
-                if free:
-                    state = np.uint8(2)
-                elif fill:
-                    dx = x - fill_xy_r2[0]
-                    dy = y - fill_xy_r2[1]
-                    if dx * dx + dy * dy <= fill_xy_r2[2] and z >= fill_z[0] and z <= fill_z[1]:
-                        state = np.uint8(3)
-                    else:
-                        state = np.uint8(2)
-                if state != 0:
-                    ts = one if state == 2 else -one
-                    w = cw
-                    c0 = c1 = c2 = cc
-            tsdf[b, v] = ts
-            weight[b, v] = w
-            rgb[b, v, 0] = c0
-            rgb[b, v, 1] = c1
-            rgb[b, v, 2] = c2
-            seen[b, v] = state
+        for zz in range(r):
+            z = np.float32(keys[b, 2] * r + zz) * vs
+            for yy in range(r):
+                y = np.float32(keys[b, 1] * r + yy) * vs
+                for xx in range(r):
+                    v = xx + r * yy + r2 * zz
+                    x = np.float32(keys[b, 0] * r + xx) * vs
+                    ts = np.float32(0.0)
+                    w = np.float32(0.0)
+                    c0 = np.float32(0.0)
+                    c1 = np.float32(0.0)
+                    c2 = np.float32(0.0)
+                    free = False
+                    for c in range(n_cams):
+                        zc = R[c, 2, 0] * x + R[c, 2, 1] * y + R[c, 2, 2] * z + t[c, 2]
+                        if zc <= 0:
+                            continue
+                        xc = R[c, 0, 0] * x + R[c, 0, 1] * y + R[c, 0, 2] * z + t[c, 0]
+                        yc = R[c, 1, 0] * x + R[c, 1, 1] * y + R[c, 1, 2] * z + t[c, 1]
+                        u = K_depth[c, 0] * xc / zc + K_depth[c, 2]
+                        vv = K_depth[c, 1] * yc / zc + K_depth[c, 3]
+                        if not (u >= 0 and vv >= 0 and u <= wmax[c] and vv <= hmax[c]):
+                            continue
+                        ui = int(u)
+                        vi = int(vv)
+                        d_mm = depth[c, vi, ui]
+                        if d_mm == 0:
+                            continue
+                        if d_mm == far:
+                            free = True
+                            continue
+                        if not in_view[b, c]:
+                            continue
+                        d = np.float32(d_mm) / np.float32(1000.0)
+                        sdf = d - zc
+                        if d > dmax or sdf < -trunc:
+                            continue
+                        if sdf > trunc:
+                            sdf = trunc
+                        sdf = sdf / trunc
+                        inv = one / (w + one)
+                        ts = (w * ts + sdf) * inv
+                        if with_colour:
+                            # Open3D: unproject (ui, vi) at depth 1 with the depth K, project with the
+                            # colour K, round (C's round() for uf >= 0)
+                            xn = (np.float32(ui) - K_depth[c, 2]) / K_depth[c, 0]
+                            yn = (np.float32(vi) - K_depth[c, 3]) / K_depth[c, 1]
+                            uf = K_colour[c, 0] * xn + K_colour[c, 2]
+                            vf = K_colour[c, 1] * yn + K_colour[c, 3]
+                            if uf >= 0 and vf >= 0 and uf <= cwmax[c] and vf <= chmax[c]:
+                                uc = int(uf + np.float32(0.5))
+                                vc = int(vf + np.float32(0.5))
+                                c0 = (w * c0 + np.float32(colour[c, vc, uc, 0])) * inv
+                                c1 = (w * c1 + np.float32(colour[c, vc, uc, 1])) * inv
+                                c2 = (w * c2 + np.float32(colour[c, vc, uc, 2])) * inv
+                        w += one
+                    state = np.uint8(1) if w > 0 else np.uint8(0)
+                    if w == 0 and carve:
+                        if free:
+                            state = np.uint8(2)
+                        elif fill:
+                            dx = x - fill_xy_r2[0]
+                            dy = y - fill_xy_r2[1]
+                            if dx * dx + dy * dy <= fill_xy_r2[2] and z >= fill_z[0] and z <= fill_z[1]:
+                                state = np.uint8(3)
+                            else:
+                                state = np.uint8(2)
+                        if state != 0:
+                            ts = one if state == 2 else -one
+                            w = cw
+                            c0 = c1 = c2 = cc
+                    tsdf[b, v] = ts
+                    weight[b, v] = w
+                    rgb[b, v, 0] = c0
+                    rgb[b, v, 1] = c1
+                    rgb[b, v, 2] = c2
+                    seen[b, v] = state
 
 
 @nb.njit(parallel=True, cache=True)
@@ -348,16 +353,20 @@ def relax(
 
 @nb.njit(inline="always")
 def _padded_codes(
-    neighbours: I32, r: int, codes: npt.NDArray[np.uint8], b: int, pad: npt.NDArray[np.uint8]
+    neighbours: I32, r: int, tsdf: F32, weight: F32, threshold: float, b: int, pad: npt.NDArray[np.uint8]
 ) -> None:
-    """Block b's voxel codes with a one-voxel border from its neighbours, pad[x + 1, y + 1, z + 1] for x, y, z
-    in [-1, r] (0 where the neighbour block is missing)."""
+    """Block b's voxel codes (0 unusable: weight not above the threshold or no block, 1 outside, 2 inside)
+    with a one-voxel border from its neighbours, pad[x + 1, y + 1, z + 1] for x, y, z in [-1, r]."""
     p = r + 2
+    thr = np.float32(threshold)
     for zz in range(p):
         for yy in range(p):
             for xx in range(p):
                 bb, vv = _at(neighbours, b, xx - 1, yy - 1, zz - 1, r)
-                pad[xx, yy, zz] = codes[bb, vv] if bb >= 0 else np.uint8(0)
+                code = np.uint8(0)
+                if bb >= 0 and weight[bb, vv] > thr:
+                    code = np.uint8(2) if tsdf[bb, vv] < 0 else np.uint8(1)
+                pad[xx, yy, zz] = code
 
 
 @nb.njit(inline="always")
@@ -380,8 +389,9 @@ def _mesh(
     r: int,
     voxel_size: float,
     tsdf: F32,
+    weight: F32,
     rgb: F32,
-    codes: npt.NDArray[np.uint8],
+    threshold: float,
     tri_count: I32,
     tri_table: I32,
     edge_owner: I32,
@@ -394,9 +404,18 @@ def _mesh(
     tcount = np.zeros(n + 1, np.int64)
     for b in nb.prange(n):
         pad = np.empty((r + 2, r + 2, r + 2), np.uint8)
-        _padded_codes(neighbours, r, codes, b, pad)
+        _padded_codes(neighbours, r, tsdf, weight, threshold, b, pad)
         kv = 0
         kt = 0
+        outside = False
+        inside = False
+        for code in pad.ravel():
+            outside |= code == 1
+            inside |= code == 2
+        if not (outside and inside):  # one sign (or none) all around: no cube here crosses the surface
+            cases[b] = 0
+            vid[b] = -1
+            continue
         for z in range(r):
             for y in range(r):
                 for x in range(r):
@@ -486,8 +505,19 @@ def marching_cubes(
     (interpolated like the vertices, the grid's units) of the zero level set, over cubes whose 8 corners all have
     weight above ``weight_threshold`` (Open3D's rule). Deterministic: vertices in block order, then voxel, then
     axis."""
-    codes = np.where(weight > np.float32(weight_threshold), np.where(tsdf < 0, 2, 1), 0).astype(np.uint8)
-    return _mesh(keys, neighbours, r, float(voxel_size), tsdf, rgb, codes, TRI_COUNT, TRI_TABLE, EDGE_OWNER)
+    return _mesh(
+        keys,
+        neighbours,
+        r,
+        float(voxel_size),
+        tsdf,
+        weight,
+        rgb,
+        float(weight_threshold),
+        TRI_COUNT,
+        TRI_TABLE,
+        EDGE_OWNER,
+    )
 
 
 @nb.njit(cache=True)
