@@ -445,6 +445,7 @@ class TSDFFusion:
         p = self.params
         r = p.block_resolution
         n = int(keys.shape[0])
+        tsdfkernels.use_threads()
         depth = _stack([prep.up for prep in inputs])
         sizes = np.array([prep.up.shape[:2] for prep in inputs], np.int32)
         if use_colour:

@@ -15,6 +15,7 @@ a consistent face rule, so the mesh is watertight wherever the grid is.
 from __future__ import annotations
 
 import heapq
+import os
 
 import numba as nb
 import numpy as np
@@ -112,6 +113,16 @@ def mc_tables() -> tuple[I32, I32, I32]:
 
 
 TRI_COUNT, TRI_TABLE, EDGE_OWNER = mc_tables()
+
+
+def use_threads() -> int:
+    """Sets the calling thread's Numba thread count: ``OMP_NUM_THREADS`` where it is set (the local executor and
+    Ray give each worker its share of the CPUs there, as for Open3D's OpenMP), else every CPU; returns it."""
+    limit = int(nb.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+    want = os.environ.get("OMP_NUM_THREADS", "").strip()
+    n = min(limit, int(want)) if want.isdigit() and int(want) > 0 else limit
+    nb.set_num_threads(n)
+    return n
 
 
 def block_neighbours(keys: I32) -> I32:

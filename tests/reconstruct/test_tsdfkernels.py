@@ -162,3 +162,13 @@ def test_vertex_components_match_a_graph_search() -> None:
     sub = mesh.select_triangles(keep)
     np.testing.assert_array_equal(sub.vertices_m[sub.triangles], mesh.vertices_m[t[keep]])
     assert sub.n_vertices == np.unique(t[keep]).size
+
+
+def test_kernels_take_the_workers_share_of_the_cpus(monkeypatch: pytest.MonkeyPatch) -> None:
+    """OMP_NUM_THREADS (set by the local executor per worker, and by Ray per task) limits the kernels' threads."""
+    import numba
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert K.use_threads() == 1 and numba.get_num_threads() == 1
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert K.use_threads() == numba.config.NUMBA_NUM_THREADS == numba.get_num_threads()
