@@ -64,11 +64,22 @@ def _cluster_pids(marker: str) -> list[int]:
     return sorted(found)
 
 
+_TOKEN: list[str] = []
+
+
+def _process_token() -> str:
+    """One auth token for every cluster this process starts: Ray reads the token once per process, so a second
+    cluster with another token could not be joined from here ("InvalidAuthToken")."""
+    if not _TOKEN:
+        _TOKEN.append(secrets.token_hex(32))
+    return _TOKEN[0]
+
+
 class LocalRayCluster:
     """``with LocalRayCluster(num_cpus=2) as address: ...`` runs a head node on 127.0.0.1.
 
-    Ray's token authentication (on by default for ``ray start --head`` since Ray 2.5x) gets a fresh token in the
-    cluster's temp dir; ``start()`` also puts ``RAY_AUTH_MODE``/``RAY_AUTH_TOKEN_PATH`` into this process's
+    Ray's token authentication (on by default for ``ray start --head`` since Ray 2.5x) gets a token in the
+    cluster's temp dir (this process's one token: :func:`_process_token`); ``start()`` also puts ``RAY_AUTH_MODE``/``RAY_AUTH_TOKEN_PATH`` into this process's
     environment (``stop()`` takes them out) so that jobs started from here can connect.
     """
 
@@ -104,7 +115,7 @@ class LocalRayCluster:
             "--disable-usage-stats",
         ]
         token = self.temp_dir / "auth_token"
-        token.write_text(secrets.token_hex(32))
+        token.write_text(_process_token())
         token.chmod(0o600)
         self.auth_env = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token)}
         self._saved_env = {k: os.environ.get(k) for k in self.auth_env}
