@@ -1,9 +1,11 @@
-"""Per-frame multi-view TSDF fusion (Open3D ``t.geometry.VoxelBlockGrid``).
+"""Per-frame multi-view TSDF fusion on Open3D's block grid (``t.geometry.VoxelBlockGrid`` blocks).
 
 For one sync set: every camera's depth is undistorted (nearest neighbour, precomputed map), cleaned (background
 model, depth-edge / flying-pixel filter, edge-preserving bilateral smoothing), cut to the capture volume (floor
-cut included), then integrated with colour into one TSDF; marching cubes, small components removed, optional
-decimation. See docs/reconstruction.md.
+cut included), then integrated with colour into one TSDF, free space carved and unseen surface closed;
+marching cubes, small components removed, optional decimation. Two engines build the same TSDF: ``numba``
+(reconstruct/tsdfkernels.py: one compiled pass over the voxels for every camera; the default) and ``open3d``
+(``VoxelBlockGrid.integrate`` per camera and Open3D's marching cubes). See docs/reconstruction.md.
 """
 
 from __future__ import annotations
@@ -133,7 +135,7 @@ class TSDFParams(BaseModel):
         "numba",
         description="'numba': compiled kernels (reconstruct/tsdfkernels.py) integrate every camera, carve and "
         "close in one pass over the voxels, then relax and mesh; 'open3d': Open3D's VoxelBlockGrid integrate "
-        "and marching cubes (the reference: the same TSDF voxel for voxel, ~3x slower on the CPU, "
+        "and marching cubes (the reference: the same TSDF voxel for voxel, 2-3x slower on the CPU, "
         "device-agnostic)",
     )
     colour: bool = Field(True, description="fuse vertex colours from the colour images")
