@@ -6,6 +6,8 @@ cd "$(dirname "$0")/.."
 
 need_apt=()
 dpkg -s libusb-1.0-0 >/dev/null 2>&1 || need_apt+=(libusb-1.0-0)
+# GNU OpenMP: the threading layer of the compiled fusion kernels (reconstruct/tsdfkernels.py)
+dpkg -s libgomp1 >/dev/null 2>&1 || need_apt+=(libgomp1)
 # the browser tests (pytest -m browser) drive Debian's chromium through playwright: no browser download
 dpkg -s chromium >/dev/null 2>&1 || need_apt+=(chromium)
 if [ ${#need_apt[@]} -gt 0 ]; then
