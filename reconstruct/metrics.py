@@ -25,6 +25,8 @@ from the meshes in canonical order (the figures do not depend on vertex or trian
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -85,6 +87,29 @@ class SurfaceQuery:
         return d, r["primitive_normals"].numpy().astype(np.float64)
 
 
+_OUTER_CACHE: OrderedDict[bytes, tuple[MeshData, float]] = OrderedDict()
+_OUTER_CACHE_SIZE = 4
+
+
+def _outer_surface_cached(truth: MeshData) -> tuple[MeshData, float]:
+    """:func:`outer_surface` of a canonical truth mesh, remembered for the last few truths (keyed by a digest of
+    its arrays): benchmarks and tests score many reconstructions against one truth, and the occupancy queries
+    cost more than the scoring."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(truth.vertices_m).tobytes())
+    h.update(np.ascontiguousarray(truth.triangles).tobytes())
+    key = h.digest()
+    hit = _OUTER_CACHE.get(key)
+    if hit is None:
+        hit = outer_surface(truth)
+        _OUTER_CACHE[key] = hit
+        while len(_OUTER_CACHE) > _OUTER_CACHE_SIZE:
+            _OUTER_CACHE.popitem(last=False)
+    else:
+        _OUTER_CACHE.move_to_end(key)
+    return hit
+
+
 def evaluate(
     recon: MeshData,
     truth: MeshData,
@@ -102,7 +127,7 @@ def evaluate(
     recon, truth = recon.canonical(), truth.canonical()
     buried_share = 0.0
     if outer_truth:
-        truth, buried_share = outer_surface(truth)
+        truth, buried_share = _outer_surface_cached(truth)
     p_rec, n_rec = sample_surface(recon, n_samples, seed)
     p_gt, n_gt = sample_surface(truth, n_samples, seed + 1)
     d_rec_gt, n_gt_at_rec = SurfaceQuery(truth).closest(p_rec)

@@ -136,3 +136,22 @@ def test_an_open_truth_surface_has_nothing_buried() -> None:
     m = evaluate(open_truth, _merged(open_truth, inner), n_samples=20_000)
     assert m["truth_buried_share"] == 0.0  # the inner sphere is closed but inside nothing closed
     assert evaluate(truth, open_truth, n_samples=20_000)["truth_buried_share"] == 0.0
+
+
+def test_a_remembered_outer_surface_is_never_served_for_another_truth() -> None:
+    """evaluate() remembers the outer surface of its last truths: scoring against the same truth again gives the
+    same figures, a truth moved by 5 cm is not served the remembered one, and with the memory cleared the figures
+    are the same."""
+    from reconstruct import metrics
+
+    a = sphere(0.5, 60)
+    b = MeshData(sphere(0.3, 50).vertices_m + np.array([0.4, 0.0, 0.0]), sphere(0.3, 50).triangles)
+    truth = _merged(a, b)
+    moved = MeshData(truth.vertices_m + np.array([0.05, 0.0, 0.0]), truth.triangles)
+    first = evaluate(a, truth, n_samples=5_000)
+    assert evaluate(a, truth, n_samples=5_000) == first
+    other = evaluate(a, moved, n_samples=5_000)
+    assert other["accuracy_cm"] > first["accuracy_cm"] + 1.0
+    metrics._OUTER_CACHE.clear()
+    assert evaluate(a, moved, n_samples=5_000) == other
+    assert evaluate(a, truth, n_samples=5_000) == first
