@@ -7,9 +7,9 @@ integer key ``keys[b]`` (its corner in block units), voxel ``v = x + r (y + r z)
 the index of the block at offset ``(dx, dy, dz)`` in {-1, 0, 1}^3 (slot ``(dx+1) + 3 (dy+1) + 9 (dz+1)``), -1 where
 that block is not in the grid. The integration reproduces Open3D's ``VoxelBlockGrid.integrate`` voxel for voxel
 (depth read at the truncated projection, colour at the rounded one, the same truncation and running means:
-tests/reconstruct/test_tsdfkernels.py compares both), but does every camera, the free-space pass and the
-closing in one pass, in parallel over blocks; marching cubes uses a table derived here (:func:`mc_tables`) with
-a consistent face rule, so the mesh is watertight wherever the grid is.
+tests/reconstruct/test_fusion.py compares the meshes of both engines), but does every camera, the free-space
+pass and the closing in one pass, in parallel over blocks; marching cubes uses a table derived here
+(:func:`mc_tables`) with a consistent face rule, so the mesh is watertight wherever the grid is.
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ nb.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ignore
 
 F32 = npt.NDArray[np.float32]
 I32 = npt.NDArray[np.int32]
-I64 = npt.NDArray[np.int64]
 
 
 def _corner(i: int) -> tuple[int, int, int]:
@@ -596,3 +595,37 @@ def fill_unseen_colours(
         if unseen[u]:
             for ch in range(3):
                 colours[u, ch] = colours[source[u], ch] if source[u] >= 0 else np.uint8(128)
+
+
+def compile_kernels() -> None:
+    """Compiles (or loads from Numba's cache) every kernel of the fusion pipeline with the argument types fusion
+    passes, on a tiny grid: the set-up script calls it once, so no later process pays the ~20 s compilation."""
+    from reconstruct import depthkernels
+    from reconstruct.meshdata import MeshData
+
+    r, n, c = 4, 2, 1
+    keys = np.array([[0, 0, 0], [1, 0, 0]], np.int32)
+    nbrs = block_neighbours(keys)
+    depth = np.full((c, 6, 8), 1000, np.uint16)
+    cams = np.zeros((c, 2), np.int32) + np.array([6, 8], np.int32)
+    k = np.array([[4.0, 4.0, 4.0, 3.0]], np.float32)
+    tsdf = np.empty((n, r**3), np.float32)
+    weight = np.empty((n, r**3), np.float32)
+    rgb = np.empty((n, r**3, 3), np.float32)
+    state = np.empty((n, r**3), np.uint8)
+    for colour in (np.zeros((c, 6, 8, 3), np.uint8), np.zeros((c, 0, 0, 3), np.uint8)):
+        integrate(
+            keys, r, 0.01, np.ones((n, c), bool), np.eye(3, dtype=np.float32)[None], np.zeros((c, 3), np.float32),
+            k, k, depth, cams, colour, cams, 8500, 8.0, 0.04, True, True, np.zeros(3, np.float32),
+            np.zeros(2, np.float32), 1.5, -1000.0, tsdf, weight, rgb, state,
+        )  # fmt: skip
+    relax(nbrs, r, tsdf, weight, state, 0.5, 0.02, 1)
+    marching_cubes(keys, nbrs, r, 0.01, tsdf, weight, rgb, 0.5)
+    square = MeshData(np.zeros((3, 3)), np.array([[0, 1, 2]], np.int32))
+    fill_unseen_colours(square.vertices_m, square.triangles, np.zeros((3, 3), np.uint8), np.zeros(3, bool))
+    square.without_small_components(1, 0.0)
+    img = np.zeros((6, 8), np.uint16)
+    ray = np.zeros((6, 8), np.float32)
+    depthkernels.cut_depth(img, img, 30.0, 0.015, ray, ray, np.eye(3, dtype=np.float32), np.zeros(3, np.float32),
+                           np.zeros(5, np.float32))  # fmt: skip
+    depthkernels.upsample(img, 2, 8500, 0.03)

@@ -41,3 +41,7 @@ fi
 # the anny body model is built once (~50 s) and cached here
 export ANNY_CACHE_DIR="${ANNY_CACHE_DIR:-$PWD/.cache/anny}"
 mkdir -p "$ANNY_CACHE_DIR"
+
+# the compiled fusion kernels (Numba) are compiled once into their cache beside the modules (~30 s the first
+# time, ~3 s to check later), so no job, test or demo process compiles them again
+.venv/bin/python -c "from reconstruct.tsdfkernels import compile_kernels; compile_kernels()"
