@@ -390,20 +390,18 @@ class TSDFFusion:
                 f"calibrated: {sorted(self._cams)})"
             )
         t1 = time.perf_counter()
-        trunc = p.trunc_voxels
         # blocks from the depth at its own resolution (the same geometry, a quarter of the pixels); 'empty'
         # pixels (far_mm) lie beyond depth_max_m, so they select no blocks
-        block_sets = [
-            self._probe.compute_unique_block_coordinates(
-                _image(prep.depth), prep.cam.K, prep.cam.T_cam_world, 1000.0, p.depth_max_m, trunc
-            )
-            for prep in inputs
-        ]
+        block_sets = [self._blocks_of(prep) for prep in inputs]
         coords = [b.numpy() for b in block_sets]
         union, inverse = np.unique(np.concatenate(coords, axis=0), axis=0, return_inverse=True)
         n_blocks = int(union.shape[0])
         use_colour = all(prep.colour is not None for prep in inputs)
-        if p.engine == "numba":
+        if n_blocks == 0:  # no camera sees any surface (an empty stage): an empty mesh
+            empty_colours = np.zeros((0, 3)) if use_colour else None
+            mesh = _mesh_data(np.zeros((0, 3)), np.zeros((0, 3), np.int32), empty_colours)
+            t2 = time.perf_counter()
+        elif p.engine == "numba":
             in_view = np.zeros((n_blocks, len(inputs)), dtype=bool)
             start = 0
             for c, cc in enumerate(coords):
@@ -434,6 +432,17 @@ class TSDFFusion:
         }
         log.debug("fused %d cameras: %s", len(inputs), stats)
         return FusionResult(mesh, points, rgb, timings, stats)
+
+    def _blocks_of(self, prep: _Prepared) -> o3c.Tensor:
+        """The blocks (n, 3) int32 within the truncation of a camera's surface depth; none without surface."""
+        p = self.params
+        if not np.any((prep.depth > 0) & (prep.depth <= round(p.depth_max_m * 1000.0))):
+            return o3c.Tensor.from_numpy(
+                np.zeros((0, 3), np.int32)
+            )  # Open3D refuses an image that touches nothing
+        return self._probe.compute_unique_block_coordinates(
+            _image(prep.depth), prep.cam.K, prep.cam.T_cam_world, 1000.0, p.depth_max_m, p.trunc_voxels
+        )
 
     def _fuse_numba(
         self,
@@ -528,6 +537,8 @@ class TSDFFusion:
                 grid.integrate(union_t, _image(carve), cp.K_up, cp.T_cam_world, 1000.0, far_limit, trunc)
             carved = _take_weights(grid)  # (active buffer indices, voxels seen empty)
         for prep, blocks in zip(inputs, block_sets, strict=True):
+            if blocks.shape[0] == 0:  # this camera sees no surface
+                continue
             cp = prep.cam
             dimg = _image(np.where(prep.up == far, np.uint16(0), prep.up))
             if use_colour:

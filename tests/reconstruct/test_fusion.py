@@ -353,3 +353,26 @@ def test_compiled_engine_is_open3d_voxel_for_voxel(rig: Rig, params: dict[str, A
     # all but the closing's patches (~14 % of the vertices): their colour comes along the mesh's edges, which
     # the two tables' different diagonals change for about one in ten of them
     assert np.mean(diff <= 1) > 0.97
+
+
+@pytest.mark.parametrize("engine", ["numba", "open3d"])
+def test_an_empty_stage_gives_an_empty_mesh_and_a_blind_camera_is_left_out(rig: Rig, engine: str) -> None:
+    """A sync set where no camera sees any surface (everyone left the stage) fuses to an empty mesh, not an
+    Open3D error ("No block is touched"); a camera that sees nothing adds no blocks, and the others still fuse."""
+    import dataclasses
+
+    fusion = TSDFFusion(rig.cameras, TSDFParams(engine=engine), rig.volume, rig.background)
+    try:
+        blank = {
+            cid: dataclasses.replace(f, depth_mm=np.zeros_like(f.depth_mm)) for cid, f in rig.sync_set.items()
+        }
+        empty = fusion.fuse(blank)
+        assert empty.mesh.n_triangles == 0 and empty.stats["blocks"] == 0
+        assert empty.mesh.colours_rgb is not None and empty.mesh.colours_rgb.shape == (0, 3)
+        first = rig.cameras[0].camera_id
+        one_blind = {**rig.sync_set, first: blank[first]}
+        partial = fusion.fuse(one_blind)
+        assert 0 < partial.stats["blocks"] < fusion.fuse(rig.sync_set).stats["blocks"]
+        assert partial.mesh.n_triangles > 50_000
+    finally:
+        fusion.close()
