@@ -393,7 +393,7 @@ def _cube_case(pad: npt.NDArray[np.uint8], x: int, y: int, z: int) -> int:
 
 
 @nb.njit(parallel=True, cache=True)
-def _mesh(
+def marching_cubes(
     keys: I32,
     neighbours: I32,
     r: int,
@@ -401,11 +401,14 @@ def _mesh(
     tsdf: F32,
     weight: F32,
     rgb: F32,
-    threshold: float,
-    tri_count: I32,
-    tri_table: I32,
-    edge_owner: I32,
+    weight_threshold: float,
 ) -> tuple[npt.NDArray[np.float64], I32, F32]:
+    """Vertices (world metres, float64), triangles (int32, counter-clockwise seen from outside) and vertex colours
+    (interpolated like the vertices, the grid's units) of the zero level set, over cubes whose 8 corners all have
+    weight above ``weight_threshold`` (Open3D's rule). Deterministic: vertices in block order, then voxel, then
+    axis."""
+    # the tables are module constants: Numba freezes them into the compiled code
+    tri_count, tri_table, edge_owner = TRI_COUNT, TRI_TABLE, EDGE_OWNER
     n = tsdf.shape[0]
     r3 = r * r * r
     vid = np.empty((n, r3, 3), np.int32)
@@ -414,7 +417,7 @@ def _mesh(
     tcount = np.zeros(n + 1, np.int64)
     for b in nb.prange(n):
         pad = np.empty((r + 2, r + 2, r + 2), np.uint8)
-        _padded_codes(neighbours, r, tsdf, weight, threshold, b, pad)
+        _padded_codes(neighbours, r, tsdf, weight, weight_threshold, b, pad)
         kv = 0
         kt = 0
         outside = False
@@ -499,35 +502,6 @@ def _mesh(
                     tris[kt, j] = vid[bb, vv, edge_owner[e, 3]]
                 kt += 1
     return verts, tris, cols
-
-
-def marching_cubes(
-    keys: I32,
-    neighbours: I32,
-    r: int,
-    voxel_size: float,
-    tsdf: F32,
-    weight: F32,
-    rgb: F32,
-    weight_threshold: float,
-) -> tuple[npt.NDArray[np.float64], I32, F32]:
-    """Vertices (world metres, float64), triangles (int32, counter-clockwise seen from outside) and vertex colours
-    (interpolated like the vertices, the grid's units) of the zero level set, over cubes whose 8 corners all have
-    weight above ``weight_threshold`` (Open3D's rule). Deterministic: vertices in block order, then voxel, then
-    axis."""
-    return _mesh(
-        keys,
-        neighbours,
-        r,
-        float(voxel_size),
-        tsdf,
-        weight,
-        rgb,
-        float(weight_threshold),
-        TRI_COUNT,
-        TRI_TABLE,
-        EDGE_OWNER,
-    )
 
 
 @nb.njit(cache=True)
