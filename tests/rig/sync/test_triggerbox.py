@@ -558,11 +558,16 @@ def test_a_missing_port_says_what_to_check() -> None:
 
 
 def test_probe_the_builtin_box() -> None:
+    """The probe reports identity, round trips and the clock fit's residual. The residual cannot exceed half the
+    round trip of the samples it keeps (the fastest half, none slower than the median; + 1 us ticks): a bound
+    that holds however busy the machine is, where a fixed one (200 us) failed a loaded CI run at 561 us."""
     result = probe("sim")
     assert result["reachable"] is True and result["error"] is None
     assert result["model"] == p.BOX_MODEL and result["protocol"] == 1
-    assert isinstance(result["clock_residual_us"], float) and result["clock_residual_us"] < 200.0
     assert isinstance(result["round_trip_ms"], float) and result["round_trip_ms"] > 0.0
+    assert isinstance(result["round_trip_median_ms"], float)
+    residual = result["clock_residual_us"]
+    assert isinstance(residual, float) and 0.0 <= residual <= 0.5 * 1e3 * result["round_trip_median_ms"] + 2.0
 
 
 def test_emulator_schedule_triggers_the_simulator() -> None:
