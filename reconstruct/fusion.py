@@ -437,9 +437,8 @@ class TSDFFusion:
         """The blocks (n, 3) int32 within the truncation of a camera's surface depth; none without surface."""
         p = self.params
         if not np.any((prep.depth > 0) & (prep.depth <= round(p.depth_max_m * 1000.0))):
-            return o3c.Tensor.from_numpy(
-                np.zeros((0, 3), np.int32)
-            )  # Open3D refuses an image that touches nothing
+            # Open3D refuses an image that touches no block
+            return o3c.Tensor.from_numpy(np.zeros((0, 3), np.int32))
         return self._probe.compute_unique_block_coordinates(
             _image(prep.depth), prep.cam.K, prep.cam.T_cam_world, 1000.0, p.depth_max_m, p.trunc_voxels
         )
@@ -652,51 +651,19 @@ def _relax_closed(
     weight_threshold: float,
     iterations: int,
 ) -> None:
-    """Jacobi iterations on the closed voxels (block ``active[a]``, voxel ``off``): each takes the mean tsdf of
-    its 6 neighbours that marching cubes uses (weight above the threshold, across block borders); voxels a
-    surface observation reached stay fixed, and ``free`` ones (a camera saw through them) stay at least
-    :data:`FREE_FLOOR`, so the surface never moves into seen-empty space. Only the closed voxels are computed:
-    each one's 6 neighbours are found once as flat indices into the active blocks' voxels (a border voxel's
-    outer neighbour in the face neighbour block, or a zero, unusable voxel where that block is not active),
-    then every iteration is 6 gathers."""
+    """The closed voxels (block ``active[a]``, voxel ``off``; ``free`` where a camera saw through them) relaxed
+    on the grid's buffers by the compiled engine's Jacobi iterations (:func:`tsdfkernels.relax`)."""
     r = int(grid.attribute("weight").numpy().shape[1])
     r3 = r**3
     tsdf = _voxels(grid, "tsdf").reshape(-1, r3)
-    n = active.size
-    # the active blocks' voxels, flat, plus one block of zeros standing for a missing neighbour block
-    values = np.zeros((n + 1) * r3, np.float32)
-    values[: n * r3] = tsdf[active].ravel()
-    usable = np.zeros((n + 1) * r3, np.float32)
-    usable[: n * r3] = (_voxels(grid, "weight").reshape(-1, r3)[active] > weight_threshold).ravel()
-    # each block's face neighbour (its index in ``active``, or n: none), per axis (x, y, z) and direction
-    keys = grid.hashmap().key_tensor().numpy()[active].astype(np.int64)
-    lo = keys.min(axis=0) - 1
-    lut = np.full(tuple(keys.max(axis=0) - lo + 2), n, np.int64)
-    kz = keys - lo
-    lut[kz[:, 0], kz[:, 1], kz[:, 2]] = np.arange(n)
-    flat = a * r3 + off  # the closed voxels' indices in ``values``
-    zy, x = np.divmod(off, r)
-    xyz = (x, zy % r, zy // r)  # a voxel's offset is x + r (y + r z)
-    idx = np.empty((6, flat.size), np.int64)  # per closed voxel, its 6 neighbours' indices in ``values``
-    for j, (axis, step) in enumerate((ax, st) for ax in range(3) for st in (-1, 1)):
-        k = kz.copy()
-        k[:, axis] += step
-        block_nbr = lut[k[:, 0], k[:, 1], k[:, 2]]
-        np.add(flat, step * r**axis, out=idx[j])  # inside the block; the border voxels are redone below
-        border = np.flatnonzero(xyz[axis] == (0 if step < 0 else r - 1))
-        wrap = (r - 1) * r**axis * (1 if step < 0 else -1)  # to the far side of the neighbour block
-        idx[j, border] = block_nbr[a[border]] * r3 + off[border] + wrap
-    count = usable[idx].sum(axis=0)
-    move = count > 0
-    inv_count = np.float32(1.0) / np.maximum(count, np.float32(1.0))
-    floor = np.where(free, FREE_FLOOR, np.float32(-np.inf)).astype(np.float32)
-    current = values[flat]
-    weighted = values * usable
-    for _ in range(iterations):
-        mean = weighted[idx].sum(axis=0) * inv_count
-        current = np.where(move, np.maximum(mean, floor), current)
-        weighted[flat] = current  # closed voxels are usable: _close gave them the threshold + 1
-    _voxels(grid, "tsdf")[active[a] * r3 + off, 0] = current  # flat, as _close writes them
+    values = tsdf[active]  # (n, r^3) copies in the order of ``active``
+    weight = _voxels(grid, "weight").reshape(-1, r3)[active]
+    state = np.ones(values.shape, np.uint8)  # 1: fixed; 2: closed and free, 3: closed inside
+    state[a, off] = np.where(free, np.uint8(2), np.uint8(3))
+    keys = np.ascontiguousarray(grid.hashmap().key_tensor().numpy()[active], dtype=np.int32)
+    neighbours = tsdfkernels.block_neighbours(keys)
+    tsdfkernels.relax(neighbours, r, values, weight, state, weight_threshold, float(FREE_FLOOR), iterations)
+    tsdf[active] = values
 
 
 def _fxfycxcy(K: F64) -> F32:

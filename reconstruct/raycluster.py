@@ -79,8 +79,9 @@ class LocalRayCluster:
     """``with LocalRayCluster(num_cpus=2) as address: ...`` runs a head node on 127.0.0.1.
 
     Ray's token authentication (on by default for ``ray start --head`` since Ray 2.5x) gets a token in the
-    cluster's temp dir (this process's one token: :func:`_process_token`); ``start()`` also puts ``RAY_AUTH_MODE``/``RAY_AUTH_TOKEN_PATH`` into this process's
-    environment (``stop()`` takes them out) so that jobs started from here can connect.
+    cluster's temp dir (this process's one token: :func:`_process_token`); ``start()`` also puts
+    ``RAY_AUTH_MODE``/``RAY_AUTH_TOKEN_PATH`` into this process's environment (``stop()`` takes them out) so
+    that jobs started from here can connect.
     """
 
     def __init__(self, num_cpus: int = 2, temp_dir: Path | None = None) -> None:
