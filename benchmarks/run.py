@@ -25,6 +25,7 @@ BENCHMARKS = [
     "bench_daemon",
     "bench_io",
     "bench_record",
+    "bench_take_damage",
     "bench_calibration",
     "bench_fusion",
     "bench_fusion_limits",

@@ -5,6 +5,9 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from capture.errors import TakeCorruptError
 from capture.manifest import FORMAT_VERSION, INDEX_NAME, atomic_write_bytes
@@ -40,6 +43,32 @@ def write_index(take_dir: Path, index: SyncIndex, cameras: list[str]) -> None:
         ],
     }
     atomic_write_bytes(take_dir / INDEX_NAME, json.dumps(body, indent=1).encode() + b"\n")
+
+
+def sync_stats_from_index(index: SyncIndex, cameras: list[str]) -> dict[str, Any]:
+    """Sync sets of a take, how many hold every camera, how many each camera misses, and their spread (max -
+    min of the cameras' log times, microseconds)."""
+    n = len(cameras)
+    spreads = np.array(
+        [max(e.log_time_ns for e in s.values()) - min(e.log_time_ns for e in s.values()) for s in index.values()
+         if len(s) > 1],
+        dtype=np.float64,
+    ) / 1e3  # fmt: skip
+    out: dict[str, Any] = {
+        "sync_sets": len(index),
+        "complete_sets": sum(1 for s in index.values() if len(s) == n),
+        "missing_per_camera": {c: sum(1 for s in index.values() if c not in s) for c in cameras},
+        "spread_us_p50": None,
+        "spread_us_p95": None,
+        "spread_us_max": None,
+    }
+    if spreads.size:
+        out.update(
+            spread_us_p50=round(float(np.percentile(spreads, 50)), 2),
+            spread_us_p95=round(float(np.percentile(spreads, 95)), 2),
+            spread_us_max=round(float(spreads.max()), 2),
+        )
+    return out
 
 
 def read_index(take_dir: Path) -> SyncIndex | None:

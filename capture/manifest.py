@@ -10,7 +10,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from capture.errors import TakeCorruptError, TakeFormatError, TakeNameError, TakeVersionError
 
@@ -36,10 +36,25 @@ class StreamIntrinsics(_Model):
     dist: list[float] = Field(default_factory=list, description="plumb_bob distortion (k1, k2, p1, p2, k3)")
 
 
+def _safe_name(value: str, what: str) -> str:
+    if not TAKE_ID_RE.fullmatch(value) or value in {".", ".."}:
+        raise ValueError(
+            f"{what} {value!r} is not a safe file name: use 1-100 letters, digits, '.', '_' or '-', starting "
+            "with a letter or digit (it becomes a path inside the take)"
+        )
+    return value
+
+
 class CameraStream(_Model):
     """What the writer needs to know about one camera; stored in the manifest as is."""
 
     camera_id: str = Field(description="camera id; also the MCAP file name and topic prefix")
+
+    @field_validator("camera_id")
+    @classmethod
+    def _camera_id_is_a_name(cls, v: str) -> str:
+        return _safe_name(v, "camera id")
+
     colour_encoding: Literal["jpeg", "h265"] = Field(description="how colour frames are encoded")
     colour: StreamIntrinsics = Field(description="colour stream size and intrinsics")
     depth: StreamIntrinsics | None = Field(
@@ -97,6 +112,16 @@ class TakeManifest(_Model):
     recovery: dict[str, Any] | None = Field(
         default=None, description="what recover() found and lost, if it ran"
     )
+
+    @field_validator("take_id")
+    @classmethod
+    def _take_id_is_a_name(cls, v: str) -> str:
+        return _safe_name(v, "take id")
+
+    @field_validator("gt")
+    @classmethod
+    def _gt_is_a_name(cls, v: str | None) -> str | None:
+        return None if v is None else _safe_name(v, "ground-truth folder")
 
 
 def validate_take_id(take_id: str) -> str:
@@ -170,4 +195,8 @@ def read_manifest(take_dir: Path) -> TakeManifest:
     try:
         return TakeManifest.model_validate(raw)
     except ValidationError as e:
-        raise TakeCorruptError(f"{path} does not match the take format: {e}", path=path) from e
+        details = "; ".join(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors())
+        raise TakeCorruptError(
+            f"{path} does not match the take format ({details}): fix it or restore it from a backup",
+            path=path,
+        ) from e

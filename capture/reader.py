@@ -20,7 +20,7 @@ from mcap.records import Channel, Message
 from capture.errors import TakeCorruptError, TakeFormatError
 from capture.index import IndexEntry, SyncIndex, add_entry, read_index
 from capture.manifest import CameraStream, TakeManifest, read_manifest
-from capture.mcapio import ScanResult, has_summary, iter_records_tolerant, meta_json, topic
+from capture.mcapio import ScanResult, camera_channels, has_summary, iter_records_tolerant, meta_json, topic
 from capture.records import ColourFormat, Frame
 
 log = logging.getLogger(__name__)
@@ -137,9 +137,11 @@ class Take:
         if not path.exists():
             raise TakeCorruptError(f"{path} is missing: restore it or run recover()", path=path)
         result = ScanResult(path=path, file_size=path.stat().st_size)
-        yield from frames_from_messages(camera_id, iter_records_tolerant(path, result), decode=decode)
-        if result.error is not None:
-            log.debug("%s: stopped at byte %d (%s)", path, result.good_bytes, result.error)
+        messages = iter_records_tolerant(path, result, fallback_channels=camera_channels(camera_id))
+        yield from frames_from_messages(camera_id, messages, decode=decode)
+        if result.damage:
+            log.warning("%s: %d unreadable spans skipped (%d bytes; first: %s): run `rig takes verify`",
+                        path, len(result.damage), result.damaged_bytes, result.error)  # fmt: skip
 
     def index(self) -> SyncIndex:
         """The sync index: from ``index.json``, or rebuilt by scanning the MCAPs when it is missing."""
@@ -212,22 +214,30 @@ class Take:
     def _frame_at(self, camera_id: str, entry: IndexEntry) -> Frame | None:
         path = self.mcap_path(camera_id)
         if has_summary(path):
-            with path.open("rb") as fh:
-                reader = make_reader(fh)
-                msgs = (
-                    (ch, m)
-                    for _, ch, m in reader.iter_messages(
-                        topics=[topic(camera_id, k) for k in ("colour", "depth", "meta")],
-                        starting_at=entry.log_time_ns,
-                        ending_at=entry.log_time_ns,
-                        log_time_order=False,
-                    )
-                    if m.sequence == entry.record
-                )
-                for fr in frames_from_messages(camera_id, msgs):
-                    return fr
-            return None
-        for fr in self.frames(camera_id):  # no summary (crashed take): scan
+            try:
+                return self._frame_at_indexed(path, camera_id, entry)
+            except Exception as e:  # a damaged summary or chunk (CRC, zstd/lz4 and record errors alike)
+                log.warning("%s: indexed read failed (%s); scanning the file", path, e)
+        for fr in self.frames(camera_id):  # no summary (crashed take), or a damaged one: scan
             if fr.record == entry.record:
+                return fr
+        return None
+
+    @staticmethod
+    def _frame_at_indexed(path: Path, camera_id: str, entry: IndexEntry) -> Frame | None:
+        """One frame through the file's summary (seeking), every chunk read checked against its CRC."""
+        with path.open("rb") as fh:
+            reader = make_reader(fh, validate_crcs=True)
+            msgs = (
+                (ch, m)
+                for _, ch, m in reader.iter_messages(
+                    topics=[topic(camera_id, k) for k in ("colour", "depth", "meta")],
+                    starting_at=entry.log_time_ns,
+                    ending_at=entry.log_time_ns,
+                    log_time_order=False,
+                )
+                if m.sequence == entry.record
+            )
+            for fr in frames_from_messages(camera_id, msgs):
                 return fr
         return None

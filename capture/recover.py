@@ -1,4 +1,12 @@
-"""recover(): make a take left by a crashed writer readable and self-consistent again."""
+"""recover(): make a take readable and self-consistent again after a crash or damage, losing no intact frame.
+
+Each camera file is read front to back with every chunk checked against its CRC (``capture.mcapio.scan``); past
+a damaged chunk the scan picks up at the next good one. A file that is not clean (no summary, a torn tail, a
+damaged chunk, an index that disagrees) is written again beside it from every complete frame it holds; the
+original is then moved, never deleted or overwritten, into ``<take>/originals/`` (until the user removes it or
+passes ``discard_originals``). Every lost span becomes a gap with its reason, and the take's sync statistics are
+rebuilt from its index.
+"""
 
 from __future__ import annotations
 
@@ -6,76 +14,270 @@ import json
 import logging
 import os
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from mcap.records import Channel, Message
+from mcap.writer import CompressionType
 
-from capture.errors import TakeCorruptError, TakeStateError
-from capture.index import IndexEntry, SyncIndex, add_entry, write_index
-from capture.manifest import DropGap, Drops, atomic_write_bytes, fsync_dir, read_manifest, write_manifest
-from capture.mcapio import ScanResult, has_summary, iter_records_tolerant, scan, topic
+from capture.errors import TakeCorruptError, TakeFormatError
+from capture.index import IndexEntry, SyncIndex, add_entry, sync_stats_from_index, write_index
+from capture.manifest import (
+    CameraStream,
+    DropGap,
+    Drops,
+    TakeManifest,
+    atomic_write_bytes,
+    fsync_dir,
+    read_manifest,
+    validate_take_id,
+    write_manifest,
+)
+from capture.mcapio import (
+    ScanResult,
+    camera_channels,
+    has_summary,
+    iter_records_tolerant,
+    meta_json,
+    scan,
+    topic,
+)
 from capture.reader import frames_from_messages
 from capture.records import Frame
-from capture.writer import CHUNK_SIZE, PROFILE, CameraSummary, part_path
+from capture.writer import (
+    CameraSummary,
+    _calibration_msg,
+    _tf_msg,
+    open_mcap_writer,
+    part_path,
+    register_camera_channels,
+)
 
 log = logging.getLogger(__name__)
+
+ORIGINALS_DIR = "originals"  # inside the take: the files recover() replaced, as they were
+REASON_DAMAGED = "unreadable in the file (damaged or torn: see recovery)"
+REASON_TAIL = "lost at the end of the take (not yet on disk when the recording stopped)"
+REASON_NOTHING = "nothing of this camera could be read back (see recovery)"
+REASON_HEAD = "missing at the start of the take (the camera began recording late)"
 
 
 @dataclass(frozen=True, slots=True)
 class CameraRecovery:
     camera_id: str
-    rewritten: bool  # False: the file was already finished and was kept as is
+    rewritten: bool  # False: the file was clean and kept as it is
     frames_kept: int
-    messages_discarded: int  # messages of frames whose meta (commit) record was lost
+    frames_lost: int  # frames the file had numbered but that could not be read back (damage, torn tail)
+    messages_discarded: int  # messages of frames that were not complete (their meta, colour or depth lost)
     trailing_bytes_discarded: int  # unreadable bytes at the end of the original file
-    error: str | None  # why reading the original stopped
+    damaged_bytes: int  # unreadable bytes anywhere in the original (the tail included)
+    damage: tuple[str, ...] = ()  # each unreadable span and why
+    originals: tuple[str, ...] = ()  # where the replaced files are kept (relative to the take)
+    error: str | None = None  # the first damage's reason
 
 
 @dataclass(frozen=True, slots=True)
 class RecoverReport:
     take_id: str
     cameras: dict[str, CameraRecovery] = field(default_factory=dict)
+    nothing_to_do: bool = False  # a complete take whose files were all clean: left as it was
+    gaps_added: int = 0  # frames recorded as lost by this recover (end points, damage)
 
     @property
     def frames_kept(self) -> int:
         return sum(c.frames_kept for c in self.cameras.values())
 
+    @property
+    def frames_lost(self) -> int:
+        return sum(c.frames_lost for c in self.cameras.values())
 
-def _rewrite(path: Path, camera_id: str) -> CameraRecovery:
-    res = scan(path)
-    committed = {m.sequence for ch, m in res.messages if ch.topic == topic(camera_id, "meta")}
-    static = {topic(camera_id, "calibration"), topic(camera_id, "tf")}
-    keep = [(ch, m) for ch, m in res.messages if m.sequence in committed or ch.topic in static]
-    orig = path.with_name(path.name + ".orig")
-    tmp = path.with_name(f".{path.name}.recover.tmp")
-    os.replace(path, orig)
-    with tmp.open("wb") as fh:
-        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
-        w.start(profile=PROFILE, library="rigcap-recover")
-        schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in res.schemas.items()}
-        channel_ids = {
-            cid: w.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), c.metadata)
-            for cid, c in res.channels.items()
-        }
-        for ch, m in keep:
-            w.add_message(channel_ids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
-        w.finish()  # type: ignore[no-untyped-call]
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
-    return CameraRecovery(
-        camera_id=camera_id,
-        rewritten=True,
-        frames_kept=len(committed),
-        messages_discarded=len(res.messages) - len(keep),
+
+# -- one file -------------------------------------------------------------------------------------------
+def _complete_messages(
+    res: ScanResult, camera_id: str
+) -> tuple[list[tuple[Channel, Message]], list[tuple[Channel, Message]], int]:
+    """(static messages, messages of complete frames, messages discarded). A frame is complete when its meta,
+    its colour and (if its meta says it has one) its depth were all read; partial frames are discarded."""
+    t_colour, t_depth, t_meta = (topic(camera_id, k) for k in ("colour", "depth", "meta"))
+    static_topics = {topic(camera_id, "calibration"), topic(camera_id, "tf")}
+    parts: dict[int, set[str]] = {}
+    has_depth: dict[int, bool] = {}
+    static: list[tuple[Channel, Message]] = []
+    for ch, m in res.messages:
+        if ch.topic in static_topics:
+            static.append((ch, m))
+            continue
+        parts.setdefault(m.sequence, set()).add(ch.topic)
+        if ch.topic == t_meta:
+            try:
+                has_depth[m.sequence] = bool(meta_json(m.data).get("has_depth", False))
+            except ValueError:
+                parts[m.sequence].discard(t_meta)  # a meta that does not parse commits nothing
+    complete = {
+        r
+        for r, got in parts.items()
+        if t_meta in got and t_colour in got and (t_depth in got or not has_depth.get(r, False))
+    }
+    frames = [(ch, m) for ch, m in res.messages if ch.topic not in static_topics and m.sequence in complete]
+    discarded = len(res.messages) - len(static) - len(frames)
+    return static, frames, discarded
+
+
+def _static_from_manifest(cam: CameraStream, log_ns: int) -> list[tuple[str, bytes]]:
+    """The calibration (and pose) messages a camera's file starts with, made again from the manifest."""
+    cid = cam.camera_id
+    out = [("calibration", _calibration_msg(cam.colour, f"{cid}/colour", log_ns).SerializeToString())]
+    if cam.depth is not None:
+        out.append(("calibration", _calibration_msg(cam.depth, f"{cid}/depth", log_ns).SerializeToString()))
+    if cam.T_world_cam is not None:
+        out.append(("tf", _tf_msg(cam.T_world_cam, cid, log_ns).SerializeToString()))
+    return out
+
+
+def _write_file(
+    dst: Path,
+    cam: CameraStream,
+    static: list[tuple[Channel, Message]],
+    frames: Iterable[tuple[Channel, Message, int]],
+    *,
+    library: str,
+) -> None:
+    """Writes a clean MCAP of one camera: its static messages (made from the manifest when none survived),
+    then ``frames`` as (channel, message, record offset); fsynced. Raises OSError (a full disk) with ``dst``
+    removed."""
+    cid = cam.camera_id
+    try:
+        with dst.open("xb") as fh:
+            w = open_mcap_writer(fh, CompressionType.ZSTD, library=library)
+            ids = register_camera_channels(w, cid)
+            kind_of = {topic(cid, k): k for k in ids}
+            first: int | None = None
+            for ch, m, offset in frames:
+                if first is None:
+                    first = m.log_time
+                    if static:
+                        for sch, sm in static:
+                            w.add_message(ids[kind_of[sch.topic]], sm.log_time, sm.data, sm.publish_time, 0)
+                    else:
+                        for kind, data in _static_from_manifest(cam, m.log_time):
+                            w.add_message(ids[kind], m.log_time, data, m.publish_time, 0)
+                w.add_message(ids[kind_of[ch.topic]], m.log_time, m.data, m.publish_time, m.sequence + offset)
+            w.finish()  # type: ignore[no-untyped-call]
+            fh.flush()
+            os.fsync(fh.fileno())
+    except BaseException:
+        dst.unlink(missing_ok=True)
+        raise
+
+
+def _keep_original(take_dir: Path, path: Path, discard: bool) -> str | None:
+    """Moves a replaced file into ``originals/`` (a new name if one is there already), or deletes it when the
+    caller asked to discard originals. Returns where it is kept (relative to the take)."""
+    if discard:
+        path.unlink(missing_ok=True)
+        return None
+    keep = take_dir / ORIGINALS_DIR
+    keep.mkdir(exist_ok=True)
+    dst = keep / path.name
+    k = 1
+    while dst.exists():
+        dst = keep / f"{path.stem}.{k}{path.suffix}"
+        k += 1
+    os.replace(path, dst)
+    fsync_dir(keep)
+    return str(dst.relative_to(take_dir))
+
+
+def _tmp_of(path: Path) -> Path:
+    return path.with_name(f".{path.name}.recover.tmp")
+
+
+def _resume_interrupted(take_dir: Path, path: Path) -> None:
+    """Finishes what an interrupted recover() left: its finished copy is put in place, or an original that was
+    moved (legacy ``.orig`` or ``originals/``) is put back."""
+    tmp = _tmp_of(path)
+    if path.exists():
+        tmp.unlink(missing_ok=True)  # a copy that was never put in place: the file it copies is still there
+        return
+    if tmp.exists() and has_summary(tmp):
+        os.replace(tmp, path)
+        fsync_dir(take_dir)
+        return
+    tmp.unlink(missing_ok=True)
+    legacy = path.with_name(path.name + ".orig")
+    if legacy.exists():
+        os.replace(legacy, path)
+        return
+    pattern = re.compile(re.escape(path.stem) + r"(\.\d+)?" + re.escape(path.suffix))
+    kept = sorted(
+        (p for p in (take_dir / ORIGINALS_DIR).glob(f"*{path.suffix}") if pattern.fullmatch(p.name)),
+        key=lambda p: p.stat().st_mtime,
+    )
+    if kept:
+        os.replace(kept[-1], path)
+
+
+@dataclass
+class _FileState:
+    path: Path
+    frames: list[Frame]  # complete frames, in file order (records as written)
+    recovery: CameraRecovery
+    expected_frames: int | None  # frames the file's own summary says it holds (a finished file)
+
+
+def _repair_file(take_dir: Path, cam: CameraStream, path: Path, discard: bool) -> _FileState:
+    cid = cam.camera_id
+    res = scan(path, fallback_channels=camera_channels(cid))
+    static, kept, discarded = _complete_messages(res, cid)
+    meta_channel = next(
+        (ch.id for ch in res.summary_channels.values() if ch.topic == topic(cid, "meta")), None
+    )
+    expected = res.summary_counts.get(meta_channel) if meta_channel is not None else None
+    frames = list(frames_from_messages(cid, iter(kept), decode=False))
+    numbered = max((f.record for f in frames), default=-1) + 1
+    if expected is not None:
+        numbered = max(numbered, expected)
+    damage = tuple(f"bytes {d.start}-{d.end}: {d.reason}" for d in res.damage)
+    damage += tuple(res.index_problems)
+    if res.summary_ok is False:
+        damage += ("the summary's CRC or records are wrong",)
+    if res.data_crc_ok is False:
+        damage += ("the data section's CRC does not match (a record outside the chunks changed)",)
+    originals: tuple[str, ...] = ()
+    if not res.clean:
+        tmp = _tmp_of(path)
+        tmp.unlink(missing_ok=True)
+        try:
+            _write_file(tmp, cam, static, ((ch, m, 0) for ch, m in kept), library="rigcap-recover")
+        except OSError as e:
+            raise TakeCorruptError(
+                f"{cid}: cannot write the recovered copy of {path.name} beside it ({e}); the original is "
+                "untouched: free some space and run recover again",
+                path=path,
+            ) from e
+        kept_at = _keep_original(take_dir, path, discard)
+        os.replace(tmp, path)
+        fsync_dir(take_dir)
+        originals = () if kept_at is None else (kept_at,)
+    rec = CameraRecovery(
+        camera_id=cid,
+        rewritten=not res.clean,
+        frames_kept=len(frames),
+        frames_lost=numbered - len(frames),
+        messages_discarded=discarded,
         trailing_bytes_discarded=res.trailing_bytes,
+        damaged_bytes=res.damaged_bytes,
+        damage=damage,
+        originals=originals,
         error=res.error,
     )
+    return _FileState(path, frames, rec, expected)
 
 
+# -- continuation parts ---------------------------------------------------------------------------------
 PART_RE = r"\.part(\d+)\.mcap"
 
 
@@ -89,53 +291,30 @@ def continuation_parts(take_dir: Path, camera_id: str) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def _frames_of(path: Path, camera_id: str) -> list[Frame]:
-    res = ScanResult(path=path, file_size=path.stat().st_size)
-    return list(frames_from_messages(camera_id, iter_records_tolerant(path, res), decode=False))
-
-
-def _merge(take_dir: Path, camera_id: str, files: list[Path], offsets: list[int]) -> None:
-    """Writes ``files`` (finished MCAPs of one camera, in time order) as one ``<cam>.mcap``, renumbering each
-    file's records by its offset. Crash-safe: the new file is complete before a journal names the parts, and
-    an interrupted merge is finished by the next recover()."""
-    main = part_path(take_dir, camera_id, 0)
+def _merge(take_dir: Path, cam: CameraStream, files: list[Path], offsets: list[int]) -> None:
+    """Writes ``files`` (clean MCAPs of one camera, in time order) as one ``<cam>.mcap``, renumbering each
+    file's records by its offset. Every frame of every part is carried over (the parts were made clean
+    first), so the parts are deleted once the merged file is in place. Crash-safe: the new file is complete
+    before a journal names the parts, and an interrupted merge is finished by the next recover()."""
+    cid = cam.camera_id
+    main = part_path(take_dir, cid, 0)
     tmp = main.with_name(f".{main.name}.merge.tmp")
     journal = main.with_name(f".{main.name}.merge.json")
-    static = {topic(camera_id, "calibration"), topic(camera_id, "tf")}
-    with tmp.open("wb") as fh:
-        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
-        w.start(profile=PROFILE, library="rigcap-merge")
-        channel_ids: dict[str, int] = {}
-        for k, (path, offset) in enumerate(zip(files, offsets, strict=True)):
+    static_topics = {topic(cid, "calibration"), topic(cid, "tf")}
+    first = scan(files[0], fallback_channels=camera_channels(cid))
+    static = [(ch, m) for ch, m in first.messages if ch.topic in static_topics]
+
+    def frames() -> Iterable[tuple[Channel, Message, int]]:
+        for path, offset in zip(files, offsets, strict=True):
             res = ScanResult(path=path, file_size=path.stat().st_size)
-            committed = {
-                m.sequence
-                for ch, m in iter_records_tolerant(path, res)
-                if ch.topic == topic(camera_id, "meta")
-            }
-            res = ScanResult(path=path, file_size=path.stat().st_size)
-            schema_ids: dict[int, int] = {}
-            for ch, m in iter_records_tolerant(path, res):
-                if ch.topic not in channel_ids:
-                    schema = res.schemas.get(ch.schema_id)
-                    if schema is not None and ch.schema_id not in schema_ids:
-                        schema_ids[ch.schema_id] = w.register_schema(
-                            schema.name, schema.encoding, schema.data
-                        )
-                    channel_ids[ch.topic] = w.register_channel(
-                        ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), ch.metadata
-                    )
-                if ch.topic in static:
-                    if k > 0:
-                        continue  # the first part's calibration and pose stand for the camera
-                elif m.sequence not in committed:
-                    continue
-                w.add_message(channel_ids[ch.topic], m.log_time, m.data, m.publish_time, m.sequence + offset)
-        w.finish()  # type: ignore[no-untyped-call]
-        fh.flush()
-        os.fsync(fh.fileno())
+            for ch, m in iter_records_tolerant(path, res, fallback_channels=camera_channels(cid)):
+                if ch.topic not in static_topics:
+                    yield ch, m, offset
+
+    tmp.unlink(missing_ok=True)
+    _write_file(tmp, cam, static, frames(), library="rigcap-merge")
     atomic_write_bytes(journal, json.dumps({"parts": [p.name for p in files[1:]]}).encode())
-    _finish_merge(take_dir, camera_id)
+    _finish_merge(take_dir, cid)
 
 
 def _finish_merge(take_dir: Path, camera_id: str) -> None:
@@ -150,11 +329,13 @@ def _finish_merge(take_dir: Path, camera_id: str) -> None:
         os.replace(tmp, main)
         fsync_dir(take_dir)
     for name in json.loads(journal.read_text())["parts"]:
-        (take_dir / name).unlink(missing_ok=True)
+        validate_take_id(Path(name).stem.split(".")[0])  # a journal never names a file outside the take
+        (take_dir / Path(name).name).unlink(missing_ok=True)
     fsync_dir(take_dir)
     journal.unlink()
 
 
+# -- one camera -----------------------------------------------------------------------------------------
 def _median_period(frames: list[Frame]) -> float | None:
     if len(frames) < 3:
         return None
@@ -163,130 +344,258 @@ def _median_period(frames: list[Frame]) -> float | None:
     return float(np.median(dt)) if dt.size else None
 
 
-def recover_camera(take_dir: Path, camera_id: str) -> tuple[CameraRecovery, CameraSummary]:
-    """Makes one camera's MCAP readable (rewritten when it lacks a summary), merges the continuation parts a
-    worker restart left (``<cam>.part<k>.mcap``) into it, and summarises what it holds: frames, the index,
-    and every gap (sequence gaps, reconnects and restarts counted from the time they span)."""
-    _finish_merge(take_dir, camera_id)
-    mcap_path = part_path(take_dir, camera_id, 0)
-    if not mcap_path.exists():
-        orig = mcap_path.with_name(mcap_path.name + ".orig")
-        if orig.exists():  # an earlier recover() was interrupted: start again from the original
-            os.replace(orig, mcap_path)
-        else:
-            raise TakeCorruptError(
-                f"{mcap_path} is missing: nothing to recover for {camera_id}", path=mcap_path
-            )
-    files = [mcap_path, *continuation_parts(take_dir, camera_id)]
-    rewritten = False
-    discarded = trailing = 0
-    error: str | None = None
-    for f in files:
-        orig = f.with_name(f.name + ".orig")
-        if not f.exists() and orig.exists():
-            os.replace(orig, f)
-        if has_summary(f):
-            res = scan(f)
-            trailing += res.trailing_bytes
-            error = error or res.error
-        else:
-            r = _rewrite(f, camera_id)
-            rewritten = True
-            discarded += r.messages_discarded
-            trailing += r.trailing_bytes_discarded
-            error = error or r.error
-            f.with_name(f.name + ".orig").unlink(missing_ok=True)  # the rewrite is complete and fsynced
-    per_file = [_frames_of(f, camera_id) for f in files]
-    offsets = list(np.cumsum([0] + [max((fr.record for fr in fs), default=-1) + 1 for fs in per_file[:-1]]))
-    offsets = [int(o) for o in offsets]
-    period = _median_period([fr for fs in per_file for fr in fs])
-    gaps: list[DropGap] = []
-    index: list[tuple[int, IndexEntry]] = []
-    prev: Frame | None = None
-    n = 0
-    for k, (fs, offset) in enumerate(zip(per_file, offsets, strict=True)):
-        for i, fr in enumerate(fs):
-            n += 1
-            if prev is not None:
-                if k > 0 and i == 0:
-                    reason = "camera worker restarted (continued in a new part)"
-                    lost = _frames_between(prev, fr, period)
-                elif fr.session != prev.session:
-                    reason = "camera disconnected (reconnected as a new session)"
-                    lost = _frames_between(prev, fr, period)
-                else:
-                    reason, lost = "sequence gap", fr.sequence - prev.sequence - 1
-                if lost > 0:
-                    gaps.append(DropGap(camera_id=camera_id, count=lost, reason=reason,
-                                        after_sequence=prev.sequence, rig_ts_s=prev.rig_ts_s))  # fmt: skip
-            prev = fr
-            if fr.trigger_index is not None:
-                index.append((fr.trigger_index, IndexEntry(fr.record + offset, fr.log_time_ns)))
-    if len(files) > 1:
-        _merge(take_dir, camera_id, files, offsets)
-    flat = [fr for fs in per_file for fr in fs]
-    result = CameraRecovery(camera_id, rewritten or len(files) > 1, n, discarded, trailing, error)
-    first = flat[0].rig_ts_s if flat else None
-    last = flat[-1].rig_ts_s if flat else None
-    return result, CameraSummary(camera_id, n, first, last, tuple(gaps), tuple(index))
-
-
 def _frames_between(a: Frame, b: Frame, period: float | None) -> int:
     if period is None or period <= 0:
         return 0
     return max(0, round((b.rig_ts_s - a.rig_ts_s) / period) - 1)
 
 
-def recover(path: Path | str) -> RecoverReport:
-    """Rebuild MCAP summaries, ``index.json`` and manifest counts of a take whose writer never closed.
+@dataclass(frozen=True, slots=True)
+class CameraResult:
+    recovery: CameraRecovery
+    summary: CameraSummary
+    period_s: float | None
+    first_trigger: int | None
+    last_trigger: int | None
+    lead_lost: int = 0  # frames before the first readable one already counted as lost in the file
+    tail_lost: int = 0  # frames after the last readable one already counted (from the file's own summary)
 
-    Each MCAP without a summary is rewritten from what is readable (the original is kept as ``.orig`` until
-    the rewrite is fsynced); continuation parts are merged in. Status becomes ``recovered``; the drops are
-    rebuilt from the files; the report says what was lost.
+
+def recover_camera_files(
+    take_dir: Path, cam: CameraStream, *, discard_originals: bool = False
+) -> CameraResult:
+    """Makes one camera's MCAP clean (rewritten from its complete frames when it is not), merges the
+    continuation parts a worker restart left (``<cam>.part<k>.mcap``) into it, and summarises what it holds:
+    frames, the index, and every gap (frames lost in the file, device sequence gaps, reconnects and restarts
+    counted from the time they span)."""
+    cid = validate_take_id(cam.camera_id)
+    _finish_merge(take_dir, cid)
+    mcap_path = part_path(take_dir, cid, 0)
+    _resume_interrupted(take_dir, mcap_path)
+    if not mcap_path.exists():
+        raise TakeCorruptError(f"{mcap_path} is missing: nothing to recover for {cid}", path=mcap_path)
+    files = [mcap_path, *continuation_parts(take_dir, cid)]
+    states = [_repair_file(take_dir, cam, f, discard_originals) for f in files]
+    per_file = [s.frames for s in states]
+    offsets = [
+        int(o)
+        for o in np.cumsum([0] + [max((fr.record for fr in fs), default=-1) + 1 for fs in per_file[:-1]])
+    ]
+    flat = [fr for fs in per_file for fr in fs]
+    period = _median_period(flat)
+    gaps: list[DropGap] = []
+    index: list[tuple[int, IndexEntry]] = []
+    prev: Frame | None = None
+    lead_lost = tail_lost = 0
+    for k, (st, offset) in enumerate(zip(states, offsets, strict=True)):
+        for i, fr in enumerate(st.frames):
+            if prev is not None:
+                in_file = fr.record - prev.record - 1 if not (k > 0 and i == 0) else 0
+                if in_file > 0:
+                    gaps.append(DropGap(camera_id=cid, count=in_file, reason=REASON_DAMAGED,
+                                        after_sequence=prev.sequence, rig_ts_s=prev.rig_ts_s))  # fmt: skip
+                if k > 0 and i == 0:
+                    reason = "camera worker restarted (continued in a new part)"
+                    lost = _frames_between(prev, fr, period)
+                elif fr.session != prev.session:
+                    reason = "camera disconnected (reconnected as a new session)"
+                    lost = _frames_between(prev, fr, period) - max(0, in_file)
+                else:
+                    reason, lost = "sequence gap", fr.sequence - prev.sequence - 1 - max(0, in_file)
+                if lost > 0:
+                    gaps.append(DropGap(camera_id=cid, count=lost, reason=reason,
+                                        after_sequence=prev.sequence, rig_ts_s=prev.rig_ts_s))  # fmt: skip
+            elif fr.record > 0 and k == 0:  # the file's first frames were unreadable
+                lead_lost = fr.record
+                gaps.append(DropGap(camera_id=cid, count=fr.record, reason=REASON_DAMAGED,
+                                    after_sequence=None, rig_ts_s=None))  # fmt: skip
+            prev = fr
+            if fr.trigger_index is not None:
+                index.append((fr.trigger_index, IndexEntry(fr.record + offset, fr.log_time_ns)))
+        # frames the file's own summary counts beyond its last readable one (a damaged last chunk)
+        if st.expected_frames is not None and st.frames:
+            tail = st.expected_frames - 1 - st.frames[-1].record
+            if tail > 0:
+                tail_lost = tail if k == len(states) - 1 else 0
+                last = st.frames[-1]
+                gaps.append(DropGap(camera_id=cid, count=tail, reason=REASON_DAMAGED,
+                                    after_sequence=last.sequence, rig_ts_s=last.rig_ts_s))  # fmt: skip
+    if len(files) > 1:
+        _merge(take_dir, cam, files, offsets)
+    recs = [s.recovery for s in states]
+    merged = CameraRecovery(
+        camera_id=cid,
+        rewritten=any(r.rewritten for r in recs) or len(files) > 1,
+        frames_kept=len(flat),
+        frames_lost=sum(r.frames_lost for r in recs),
+        messages_discarded=sum(r.messages_discarded for r in recs),
+        trailing_bytes_discarded=sum(r.trailing_bytes_discarded for r in recs),
+        damaged_bytes=sum(r.damaged_bytes for r in recs),
+        damage=tuple(f"{s.path.name}: {d}" for s in states for d in s.recovery.damage),
+        originals=tuple(o for r in recs for o in r.originals),
+        error=next((r.error for r in recs if r.error), None),
+    )
+    triggers = [fr.trigger_index for fr in flat if fr.trigger_index is not None]
+    summary = CameraSummary(
+        cid,
+        len(flat),
+        flat[0].rig_ts_s if flat else None,
+        flat[-1].rig_ts_s if flat else None,
+        tuple(gaps),
+        tuple(index),
+    )
+    return CameraResult(merged, summary, period, min(triggers, default=None), max(triggers, default=None),
+                        lead_lost, tail_lost)  # fmt: skip
+
+
+def recover_camera(take_dir: Path, camera_id: str) -> tuple[CameraRecovery, CameraSummary]:
+    """:func:`recover_camera_files` for a camera of the take's manifest (the daemon's commit uses it)."""
+    m = read_manifest(take_dir)
+    cam = next((c for c in m.cameras if c.camera_id == camera_id), None)
+    if cam is None:
+        raise TakeFormatError(f"no camera {camera_id!r} in take {m.take_id}")
+    r = recover_camera_files(take_dir, cam)
+    return r.recovery, r.summary
+
+
+# -- the take -------------------------------------------------------------------------------------------
+def _end_point_gaps(
+    results: dict[str, CameraResult], fps_hint: float | None, t_start: float | None, t_end: float | None
+) -> list[DropGap]:
+    """Each camera's loss at the take's ends: frames missing before its first frame and after its last one,
+    counted in trigger indices when the take has them (exact), else in frame periods."""
+    firsts = [r.first_trigger for r in results.values() if r.first_trigger is not None]
+    lasts = [r.last_trigger for r in results.values() if r.last_trigger is not None]
+    gaps: list[DropGap] = []
+    for cid, r in results.items():
+        s = r.summary
+        period = r.period_s or (1.0 / fps_hint if fps_hint else None)
+        if s.first_rig_ts_s is None or s.last_rig_ts_s is None:  # nothing readable: the whole take is lost
+            if firsts:
+                whole = max(lasts) - min(firsts) + 1
+            elif period and t_start is not None and t_end is not None:
+                whole = round((t_end - t_start) / period) + 1
+            else:
+                continue
+            whole -= r.lead_lost
+            if whole > 0:
+                gaps.append(DropGap(camera_id=cid, count=whole, reason=REASON_NOTHING, after_sequence=None,
+                                    rig_ts_s=None))  # fmt: skip
+            continue
+        if r.first_trigger is not None and firsts:
+            head = r.first_trigger - min(firsts)
+            tail = max(lasts) - (r.last_trigger if r.last_trigger is not None else max(lasts))
+        elif period:
+            head = 0 if t_start is None else max(0, round((s.first_rig_ts_s - t_start) / period))
+            tail = 0 if t_end is None else max(0, round((t_end - s.last_rig_ts_s) / period))
+        else:
+            continue
+        head, tail = head - r.lead_lost, tail - r.tail_lost  # those are gaps already, with their reason
+        if head > 0:
+            gaps.append(
+                DropGap(camera_id=cid, count=head, reason=REASON_HEAD, after_sequence=None, rig_ts_s=None)
+            )
+        if tail > 0:
+            gaps.append(DropGap(camera_id=cid, count=tail, reason=REASON_TAIL, after_sequence=None,
+                                rig_ts_s=s.last_rig_ts_s))  # fmt: skip
+    return gaps
+
+
+def _rate_hz(m: TakeManifest) -> float | None:
+    """The take's frame rate from its rig config (the trigger box's rate, else the first camera's)."""
+    cfg = m.rig_config
+    box = cfg.get("trigger_box")
+    if isinstance(box, dict) and box.get("enabled", True) and isinstance(box.get("rate_hz"), (int, float)):
+        return float(box["rate_hz"])
+    cams = cfg.get("cameras")
+    if (
+        isinstance(cams, list)
+        and cams
+        and isinstance(cams[0], dict)
+        and isinstance(cams[0].get("fps"), (int, float))
+    ):
+        return float(cams[0]["fps"])
+    return None
+
+
+def _needs_repair(take_dir: Path, m: TakeManifest) -> bool:
+    for cam in m.cameras:
+        p = part_path(take_dir, cam.camera_id, 0)
+        if not p.exists() or continuation_parts(take_dir, cam.camera_id):
+            return True
+        res = ScanResult(path=p, file_size=p.stat().st_size)
+        for _ in iter_records_tolerant(p, res, fallback_channels=camera_channels(cam.camera_id)):
+            pass
+        if not res.clean:
+            return True
+    return False
+
+
+def recover(path: Path | str, *, discard_originals: bool = False) -> RecoverReport:
+    """Rebuilds a take after a crash, or repairs a finished take with damaged files.
+
+    Every camera file that is not clean is written again beside itself from every complete frame it holds (the
+    original moved to ``originals/``, or deleted with ``discard_originals``); continuation parts are merged in.
+    ``index.json``, the frame counts, the gaps (damage, restarts, each camera's loss at the take's ends) and the
+    sync statistics are rebuilt; status becomes ``recovered``; the report says what was kept and lost. A
+    finished take whose files are all clean is left as it is (``nothing_to_do``).
     """
     take_dir = Path(path)
     m = read_manifest(take_dir)
-    if m.status == "complete":
-        raise TakeStateError(
-            f"take {m.take_id} is complete: there is nothing to recover (run verify() instead)"
-        )
-    results: dict[str, CameraRecovery] = {}
-    index: SyncIndex = {}
-    counts: dict[str, int] = {}
-    starts: list[float] = []
-    stops: list[float] = []
-    gaps: list[DropGap] = []
+    if m.status != "recording" and not _needs_repair(take_dir, m):
+        log.info("take %s: every file is clean, nothing to recover", m.take_id)
+        return RecoverReport(take_id=m.take_id, nothing_to_do=True)
+    results: dict[str, CameraResult] = {}
     for cam in m.cameras:
-        cid = cam.camera_id
-        results[cid], summary = recover_camera(take_dir, cid)
-        counts[cid] = summary.count
-        gaps += summary.gaps
-        if summary.first_rig_ts_s is not None and summary.last_rig_ts_s is not None:
-            starts.append(summary.first_rig_ts_s)
-            stops.append(summary.last_rig_ts_s)
-        for t, e in summary.index:
+        results[cam.camera_id] = recover_camera_files(take_dir, cam, discard_originals=discard_originals)
+    index: SyncIndex = {}
+    for cid, r in results.items():
+        for t, e in r.summary.index:
             add_entry(index, t, cid, e)
-    write_index(take_dir, index, [c.camera_id for c in m.cameras])
-    recovery = {
+    ids = [c.camera_id for c in m.cameras]
+    write_index(take_dir, index, ids)
+    starts = [r.summary.first_rig_ts_s for r in results.values() if r.summary.first_rig_ts_s is not None]
+    stops = [r.summary.last_rig_ts_s for r in results.values() if r.summary.last_rig_ts_s is not None]
+    t_start = m.start_rig_ts_s if m.start_rig_ts_s is not None else min(starts, default=None)
+    t_end = m.stop_rig_ts_s if m.stop_rig_ts_s is not None else max(stops, default=None)
+    file_gaps = [g for r in results.values() for g in r.summary.gaps]
+    if m.status == "recording":  # after a crash: everything is rebuilt from the files
+        gaps = file_gaps + _end_point_gaps(results, _rate_hz(m), t_start, t_end)
+        added = sum(g.count for g in gaps)
+    else:  # a finished take: its gaps stand (queue overflows, restarts); add what the damage lost
+        gaps = list(m.drops.gaps)
+        new = [g for g in file_gaps if g.reason == REASON_DAMAGED and g not in gaps]
+        gaps += new
+        added = sum(g.count for g in new)
+    recovery: dict[str, dict[str, Any]] = {
         cid: {
-            "frames_kept": r.frames_kept,
+            "frames_kept": r.recovery.frames_kept,
             "frames_in_manifest_before": m.frame_counts.get(cid),
-            "messages_discarded": r.messages_discarded,
-            "trailing_bytes_discarded": r.trailing_bytes_discarded,
-            "rewritten": r.rewritten,
+            "frames_lost_in_file": r.recovery.frames_lost,
+            "messages_discarded": r.recovery.messages_discarded,
+            "trailing_bytes_discarded": r.recovery.trailing_bytes_discarded,
+            "damaged_bytes": r.recovery.damaged_bytes,
+            "damage": list(r.recovery.damage),
+            "originals": list(r.recovery.originals),
+            "rewritten": r.recovery.rewritten,
         }
         for cid, r in results.items()
     }
+    recovery["_take"] = {"status_before": m.status}
+    sync_stats = {**m.sync_stats, **sync_stats_from_index(index, ids)}
     m = m.model_copy(
         update={
             "status": "recovered",
-            "frame_counts": counts,
-            "start_rig_ts_s": min(starts) if starts else None,
-            "stop_rig_ts_s": max(stops) if stops else None,
+            "frame_counts": {cid: r.summary.count for cid, r in results.items()},
+            "start_rig_ts_s": t_start,
+            "stop_rig_ts_s": t_end,
             "recovery": recovery,
             "drops": Drops(count=sum(g.count for g in gaps), gaps=gaps),
+            "sync_stats": sync_stats,
         }
     )
     write_manifest(take_dir, m)
     log.info("take %s recovered: %s", m.take_id, recovery)
-    return RecoverReport(take_id=m.take_id, cameras=results)
+    return RecoverReport(
+        take_id=m.take_id, cameras={cid: r.recovery for cid, r in results.items()}, gaps_added=added
+    )

@@ -8,8 +8,9 @@ from pathlib import Path
 
 from capture.errors import TakeFormatError
 from capture.index import read_index
-from capture.mcapio import has_summary, scan
+from capture.mcapio import ScanResult, camera_channels, has_summary, iter_records_tolerant
 from capture.reader import Take, frames_from_messages
+from capture.recover import ORIGINALS_DIR
 
 
 @dataclass(frozen=True, slots=True)
@@ -21,6 +22,8 @@ class CameraCheck:
     trailing_bytes: int
     decoded_ok: int  # frames of the decode sample that decoded
     sampled: int
+    chunks_checked: int = 0  # chunks read and checked against their CRC
+    damaged_bytes: int = 0  # bytes no check could read back
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,6 +35,7 @@ class VerifyReport:
     cameras: dict[str, CameraCheck] = field(default_factory=dict)
     drops: int = 0
     sync_sets: int = 0
+    complete_sync_sets: int = 0  # sync sets that hold a frame of every camera
     sync_spread_max_s: float | None = None  # max over sync sets of (max - min rig time)
     sync_spread_median_s: float | None = None
 
@@ -41,7 +45,8 @@ class VerifyReport:
 
 
 def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
-    """Check counts, truncation, index and decodability; never raises for a bad take (reports instead)."""
+    """Checks every chunk's CRC, the summary and data-section CRCs, counts against the manifest, the index, and
+    decodes a sample of frames; never raises for a bad take (reports instead)."""
     try:
         t = take if isinstance(take, Take) else Take.open(take)
     except TakeFormatError as e:
@@ -50,29 +55,69 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
     problems: list[str] = []
     notes: list[str] = []
     if m.status == "recording":
-        problems.append("status is 'recording': the writer never closed the take (a crash?): run recover()")
+        problems.append(
+            "status is 'recording': the writer never closed the take (a crash?): run `rig takes recover`"
+        )
     elif m.status == "recovered":
-        lost = {c: r.get("messages_discarded", 0) for c, r in (m.recovery or {}).items()}
+        rec = {c: r for c, r in (m.recovery or {}).items() if not c.startswith("_")}
         notes.append(
-            "recovered after a crash; messages of uncommitted frames discarded per camera: "
-            + ", ".join(f"{c} {n}" for c, n in lost.items())
+            "recovered; frames kept / lost in the file / partial-frame messages discarded per camera: "
+            + ", ".join(
+                f"{c} {r.get('frames_kept', '?')}/{r.get('frames_lost_in_file', 0)}/{r.get('messages_discarded', 0)}"
+                for c, r in rec.items()
+            )
+        )
+    kept = (
+        sorted(p.name for p in (t.path / ORIGINALS_DIR).glob("*.mcap"))
+        if (t.path / ORIGINALS_DIR).is_dir()
+        else []
+    )
+    if kept:
+        size = sum((t.path / ORIGINALS_DIR / n).stat().st_size for n in kept)
+        notes.append(
+            f"{len(kept)} replaced original file(s) kept in {ORIGINALS_DIR}/ ({size / 1e6:.1f} MB): delete the "
+            "folder once the recovered take is what you expect"
         )
     checks: dict[str, CameraCheck] = {}
     frames_by_cam: dict[str, dict[int, tuple[int, float, int | None]]] = {}
+    total = 0
     for cam in m.cameras:
         cid = cam.camera_id
         path = t.path / f"{cid}.mcap"
         if not path.exists():
             problems.append(f"{cid}: {path.name} is missing")
             continue
-        res = scan(path)
-        frames = list(frames_from_messages(cid, iter(res.messages), decode=False))
-        frames_by_cam[cid] = {f.record: (f.log_time_ns, f.rig_ts_s, f.trigger_index) for f in frames}
+        # first pass: every chunk checked, each frame's numbers kept (not its images: a take can be large)
+        res = ScanResult(path=path, file_size=path.stat().st_size)
+        messages = iter_records_tolerant(path, res, fallback_channels=camera_channels(cid))
+        frames = [
+            (f.record, f.log_time_ns, f.rig_ts_s, f.trigger_index, f.sequence)
+            for f in frames_from_messages(cid, messages, decode=False)
+        ]
+        total += len(frames)
+        frames_by_cam[cid] = {f[0]: (f[1], f[2], f[3]) for f in frames}
         summary = has_summary(path)
-        if not summary or res.error is not None:
+        for d in res.damage:
+            if d.end >= res.file_size:
+                what = f"is truncated or torn: its last {d.size} bytes are unreadable ({d.reason})"
+            else:
+                what = f"has {d.size} unreadable bytes at {d.start}-{d.end} ({d.reason})"
+            problems.append(f"{cid}: {path.name} {what}: run `rig takes recover`")
+        if not summary and not res.damage:
+            problems.append(f"{cid}: {path.name} has no summary (unfinished): run `rig takes recover`")
+        if res.summary_ok is False:
             problems.append(
-                f"{cid}: {path.name} is truncated or unfinished ({res.trailing_bytes} trailing bytes unreadable"
-                f"{'; ' + res.error if res.error else ''}): run recover()"
+                f"{cid}: {path.name}'s summary is damaged (CRC or records): run `rig takes recover`"
+            )
+        if res.data_crc_ok is False:
+            problems.append(
+                f"{cid}: {path.name}'s data section CRC does not match (bytes changed): run `rig takes recover`"
+            )
+        for p in res.index_problems:
+            problems.append(f"{cid}: {path.name}: {p}: run `rig takes recover`")
+        if res.unknown_channel_messages:
+            problems.append(
+                f"{cid}: {res.unknown_channel_messages} messages on channels the file never defines"
             )
         expected = m.frame_counts.get(cid)
         if expected is None or expected != len(frames):
@@ -80,9 +125,16 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
         picks = sorted({0, len(frames) // 2, len(frames) - 1}) if frames else []
         picks = picks[:sample]
         ok = 0
-        full = {f.record: f for f in frames_from_messages(cid, iter(res.messages))} if picks else {}
+        want = {frames[i][0] for i in picks}
+        again = ScanResult(path=path, file_size=res.file_size)
+        picked = (
+            (c, x)
+            for c, x in iter_records_tolerant(path, again, fallback_channels=camera_channels(cid))
+            if x.sequence in want
+        )
+        full = {f.record: f for f in frames_from_messages(cid, picked)}
         for i in picks:
-            f = full.get(frames[i].record)
+            f = full.get(frames[i][0])
             good = f is not None and (
                 (f.colour_format == "h265" and bool(f.colour_data)) or f.colour_bgr is not None
             )
@@ -91,17 +143,31 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
             if good:
                 ok += 1
             else:
-                problems.append(f"{cid}: frame {frames[i].sequence} does not decode to the declared image")
-        checks[cid] = CameraCheck(cid, len(frames), expected, summary, res.trailing_bytes, ok, len(picks))
-    index = read_index(t.path)
+                problems.append(f"{cid}: frame {frames[i][4]} does not decode to the declared image")
+        checks[cid] = CameraCheck(cid, len(frames), expected, summary, res.trailing_bytes, ok, len(picks),
+                                  res.chunks, res.damaged_bytes)  # fmt: skip
+    if total == 0 and frames_by_cam:
+        problems.append("the take is empty: no camera recorded a frame")
+    try:
+        index = read_index(t.path)
+    except TakeFormatError as e:
+        index = None
+        problems.append(str(e))
     spreads: list[float] = []
+    incomplete = 0
+    missing: dict[str, int] = {}
     if index is None:
-        problems.append("index.json is missing: run recover() to rebuild it")
+        if not any("index.json" in p for p in problems):
+            problems.append("index.json is missing: run `rig takes recover` to rebuild it")
     else:
         seen: set[tuple[str, int]] = set()
+        ids = set(t.camera_ids)
         for ti, entries in index.items():
             rig = []
             for cid, entry in entries.items():
+                if cid not in ids:
+                    problems.append(f"index: trigger {ti} names camera {cid!r}, which the take does not have")
+                    continue
                 got = frames_by_cam.get(cid, {}).get(entry.record)
                 if got is None or got[0] != entry.log_time_ns or got[2] != ti:
                     problems.append(
@@ -112,12 +178,30 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
                     seen.add((cid, entry.record))
             if len(rig) > 1:
                 spreads.append(max(rig) - min(rig))
+            if len(entries) < len(ids):
+                incomplete += 1
+                for cid in ids - set(entries):
+                    missing[cid] = missing.get(cid, 0) + 1
         for cid, fs in frames_by_cam.items():
-            missing = [s for s, v in fs.items() if v[2] is not None and (cid, s) not in seen]
-            if missing:
+            lost = [s for s, v in fs.items() if v[2] is not None and (cid, s) not in seen]
+            if lost:
                 problems.append(
-                    f"index: {len(missing)} triggered frames of {cid} are not indexed (first: frame {missing[0]})"
+                    f"index: {len(lost)} triggered frames of {cid} are not indexed (first: frame {lost[0]})"
                 )
+        if incomplete:
+            notes.append(
+                f"{incomplete} of {len(index)} sync sets are incomplete (missing per camera: "
+                + ", ".join(f"{c} {n}" for c, n in sorted(missing.items()))
+                + ")"
+            )
+    untriggered = {c: sum(1 for v in fs.values() if v[2] is None) for c, fs in frames_by_cam.items()}
+    if any(untriggered.values()) and any(
+        v[2] is not None for fs in frames_by_cam.values() for v in fs.values()
+    ):
+        notes.append(
+            "frames without a trigger index (in no sync set): "
+            + ", ".join(f"{c} {n}" for c, n in untriggered.items() if n)
+        )
     return VerifyReport(
         take_id=m.take_id,
         status=m.status,
@@ -126,6 +210,7 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
         cameras=checks,
         drops=m.drops.count,
         sync_sets=0 if index is None else len(index),
+        complete_sync_sets=0 if index is None else len(index) - incomplete,
         sync_spread_max_s=max(spreads) if spreads else None,
         sync_spread_median_s=statistics.median(spreads) if spreads else None,
     )

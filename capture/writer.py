@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import os
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -34,7 +35,14 @@ from capture.manifest import (
     validate_take_id,
     write_manifest,
 )
-from capture.mcapio import META_SCHEMA, META_SCHEMA_NAME, PROTO_TYPES, file_descriptor_set, topic
+from capture.mcapio import (
+    CHANNEL_KINDS,
+    META_SCHEMA,
+    META_SCHEMA_NAME,
+    PROTO_TYPES,
+    file_descriptor_set,
+    topic,
+)
 from capture.records import FrameRecord
 
 log = logging.getLogger(__name__)
@@ -94,6 +102,33 @@ def _tf_msg(T_world_cam: list[list[float]], camera_id: str, t_ns: int) -> FrameT
     return msg
 
 
+def open_mcap_writer(fh: IO[bytes], compression: CompressionType, *, library: str) -> Writer:
+    """An MCAP writer as every rigcap file is written: chunked, chunk and data-section CRCs on."""
+    w = Writer(fh, chunk_size=CHUNK_SIZE, compression=compression, enable_crcs=True, enable_data_crcs=True)
+    w.start(profile=PROFILE, library=library)
+    return w
+
+
+def register_camera_channels(writer: Writer, camera_id: str) -> dict[str, int]:
+    """Registers one camera's schemas and channels, always in :data:`CHANNEL_KINDS` order, so that schema and
+    channel ids 1..5 mean the same in every rigcap file (a recover can read a file whose channel records were
+    lost: :func:`capture.mcapio.camera_channels`)."""
+    out: dict[str, int] = {}
+    for kind in CHANNEL_KINDS:
+        if kind == "meta":
+            name, encoding, data = META_SCHEMA_NAME, "jsonschema", json.dumps(META_SCHEMA).encode()
+        else:
+            cls = PROTO_TYPES[kind]
+            name, encoding, data = cls.DESCRIPTOR.full_name, "protobuf", file_descriptor_set(cls)
+        sid = writer.register_schema(name=name, encoding=encoding, data=data)
+        out[kind] = writer.register_channel(
+            topic=topic(camera_id, kind),
+            message_encoding="json" if kind == "meta" else "protobuf",
+            schema_id=sid,
+        )
+    return out
+
+
 def part_path(take_dir: Path, camera_id: str, part: int) -> Path:
     """File of one camera's part: ``<cam>.mcap`` for part 0, ``<cam>.part<k>.mcap`` after a worker restart."""
     return take_dir / (f"{camera_id}.mcap" if part == 0 else f"{camera_id}.part{part}.mcap")
@@ -132,6 +167,61 @@ class CameraSummary:
         )
 
 
+class _TakeFile(io.BufferedIOBase):
+    """The MCAP's file: passes every write through. :meth:`fail_with` (the ``disk_full`` / ``io_error`` fault
+    route of simulated cameras) makes the next write fail as a filling disk does: part of the data lands, then
+    ``OSError(errno)``; every later write fails without writing anything."""
+
+    def __init__(self, fh: IO[bytes]) -> None:
+        super().__init__()
+        self._fh = fh
+        self._fail: int | None = None
+        self._failed_once = False
+
+    def fail_with(self, err: int) -> None:
+        self._fail = err
+
+    def write(self, data: Any) -> int:
+        if self._fail is not None:
+            if not self._failed_once:
+                self._failed_once = True
+                view = memoryview(data)
+                self._fh.write(view[: len(view) // 2])
+                self._fh.flush()
+            raise OSError(self._fail, f"{os.strerror(self._fail)} (injected fault)")
+        return self._fh.write(data)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def flush(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+
+    def fileno(self) -> int:
+        return self._fh.fileno()
+
+    def writable(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        self._fh.close()
+        super().close()
+
+
+@dataclass(frozen=True, slots=True)
+class _Durable:
+    """What the file held at its last fsync: the state a write error rolls the writer back to."""
+
+    offset: int
+    count: int
+    last_key: tuple[int, int] | None
+    first_rig_ts_s: float | None
+    last_rig_ts_s: float | None
+    n_gaps: int
+    n_index: int
+
+
 class CameraWriter:
     """Writes one camera's MCAP of a take. Not thread-safe: call from one writer thread.
 
@@ -149,23 +239,10 @@ class CameraWriter:
     def __init__(self, path: Path, cam: CameraStream, compression: CompressionType) -> None:
         self.path = path
         self.cam = cam
-        self.fh: IO[bytes] = path.open("xb")
-        self.writer = Writer(self.fh, chunk_size=CHUNK_SIZE, compression=compression)
-        self.writer.start(profile=PROFILE, library="rigcap")
-        self.channels: dict[str, int] = {}
-        for kind, cls in PROTO_TYPES.items():
-            sid = self.writer.register_schema(
-                name=cls.DESCRIPTOR.full_name, encoding="protobuf", data=file_descriptor_set(cls)
-            )
-            self.channels[kind] = self.writer.register_channel(
-                topic=topic(cam.camera_id, kind), message_encoding="protobuf", schema_id=sid
-            )
-        sid = self.writer.register_schema(
-            name=META_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(META_SCHEMA).encode()
-        )
-        self.channels["meta"] = self.writer.register_channel(
-            topic=topic(cam.camera_id, "meta"), message_encoding="json", schema_id=sid
-        )
+        self.file = _TakeFile(path.open("xb"))
+        self.fh = cast(IO[bytes], self.file)
+        self.writer = open_mcap_writer(self.fh, compression, library="rigcap")
+        self.channels = register_camera_channels(self.writer, cam.camera_id)
         self.count = 0
         self.last_key: tuple[int, int] | None = None  # (session, sequence) of the last frame written
         self.last_rig_ts_s: float | None = None
@@ -178,6 +255,7 @@ class CameraWriter:
         self.bytes_written = 0
         self.closed = False
         self._explained = 0  # frames of the next sequence gap already recorded with their reason
+        self._durable = _Durable(self.fh.tell(), 0, None, None, None, 0, 0)
 
     @classmethod
     def open(
@@ -337,15 +415,39 @@ class CameraWriter:
         os.fsync(self.fh.fileno())
         self.unflushed_since_rig = None
         self.unflushed_since_host = time.monotonic()
+        self._durable = _Durable(self.fh.tell(), self.count, self.last_key, self.first_rig_ts_s,
+                                 self.last_rig_ts_s, len(self.gaps), len(self.index))  # fmt: skip
+
+    def abandon(self) -> CameraSummary:
+        """After a write error (full disk, I/O error): the file is cut back to what its last fsync made durable
+        (complete chunks: readable front to back, without a summary: ``rig takes recover`` finishes it) and
+        closed; nothing more is written to it, nothing is renamed. Returns what the file holds."""
+        if not self.closed:
+            self.closed = True
+            d = self._durable
+            try:
+                self.file.close()
+            except (
+                OSError
+            ) as e:  # its buffer cannot be written either: the bytes past the cut are lost anyway
+                log.warning("%s: closing %s after a write error: %s", self.camera_id, self.path.name, e)
+            try:  # after the close: nothing buffered can land past the cut
+                os.truncate(self.path, d.offset)  # frees the torn chunk's bytes; needs no space
+            except OSError as e:
+                log.warning("%s: cannot cut the torn tail of %s: %s", self.camera_id, self.path.name, e)
+            self.count, self.last_key = d.count, d.last_key
+            self.first_rig_ts_s, self.last_rig_ts_s = d.first_rig_ts_s, d.last_rig_ts_s
+            del self.gaps[d.n_gaps :], self.index[d.n_index :]
+        return self.summary()
 
     def close(self) -> CameraSummary:
         """Finishes the MCAP (summary, indexes) and returns what it holds."""
         if not self.closed:
-            self.closed = True
             self.writer.finish()  # type: ignore[no-untyped-call]
             self.fh.flush()
             os.fsync(self.fh.fileno())
             self.fh.close()
+            self.closed = True  # only now: a close that failed (full disk) leaves the file to abandon()
         return self.summary()
 
     def summary(self) -> CameraSummary:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class ReconstructError(Exception):
     """Base class of every error this package raises for a user to act on."""
@@ -13,6 +15,17 @@ class CameraSetupError(ReconstructError):
 
 class JobError(ReconstructError):
     """A job spec or job folder is inconsistent (unknown method, bad frame range, another take's outputs...)."""
+
+
+class JobFolderInUse(JobError):
+    """Another run holds the job folder (the lock on its ``.job.lock``); ``pid`` and ``host`` name that run
+    (None when it had not yet written who it is)."""
+
+    def __init__(self, message: str, *, folder: Path, pid: int | None, host: str | None) -> None:
+        super().__init__(message)
+        self.folder = folder
+        self.pid = pid
+        self.host = host
 
 
 class GroundTruthError(ReconstructError):

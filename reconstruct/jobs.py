@@ -9,6 +9,7 @@ Job folder::
     <out>/frames/frame_NNNNNN.ply   one mesh per trigger index (PLY, OBJ or GLB), vertex colours
     <out>/frames/points_NNNNNN.ply  the fused point cloud (if the method was asked for it)
     <out>/background.npz        the background model the job used (if any)
+    <out>/.job.lock             flock held by the run using the folder (one at a time); says who (JobOwner)
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from reconstruct.jobspec import (
     JobPreset,
     JobSpec,
     ResolvedJob,
+    hold_job_folder,
     load_preset,
     load_yaml_model,
     now,
@@ -103,7 +105,8 @@ def run_job(
     progress: ProgressFn | None = None,
     cancel: threading.Event | None = None,
 ) -> JobManifest:
-    """Runs (or resumes) a job; returns the final manifest (also in ``<out>/job.json``)."""
+    """Runs (or resumes) a job; returns the final manifest (also in ``<out>/job.json``). The job folder is this
+    run's alone while it runs: a second run on it raises JobFolderInUse naming this one."""
     cancel = cancel or threading.Event()
     method = get_method(spec.method)
     params = validate_params(method, spec.params)
@@ -111,70 +114,75 @@ def run_job(
     selected = parse_frames(spec.frames, take.trigger_indices())
     out = Path(spec.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    identity = _identity(spec, params)
-    manifest: JobManifest | None = None
-    if (out / MANIFEST_NAME).exists():
-        manifest = read_job_manifest(out)
-        if manifest.spec.get("_identity") != identity:
-            raise JobError(
-                f"{out} holds a job with another take, method, parameters, calibration or format: "
-                "choose another --out folder (or delete that one)"
-            )
-    if manifest is None:
-        manifest = JobManifest(
-            take_id=take.manifest.take_id,
-            spec={**spec.model_dump(mode="json"), "_identity": identity},
-            params=params,
-            status="running",
-            created=now(),
-            updated=now(),
-            software=software_versions(),
-        )
-    manifest.spec = {**spec.model_dump(mode="json"), "_identity": identity}
-    for i in selected:
-        manifest.frames.setdefault(str(i), FrameRecord(trigger_index=i))
-    todo = [
-        i
-        for i in selected
-        if not (manifest.record(i).status == "done" and _outputs_exist(out, manifest.record(i)))
-    ]
-    log.info("job %s: %d frames selected, %d to do", out, len(selected), len(todo))
-    manifest.status = "running"
-    executor: LocalExecutor | RayExecutor | None = None
-    if todo:  # connect first: a wrong cluster address fails before anything is written
-        executor = RayExecutor(spec.ray_address) if spec.executor == "ray" else LocalExecutor(spec.workers)
-    t0 = time.perf_counter()
-    try:
-        if todo and not _prepared(out, manifest.context):
-            ctx = method.prepare(ResolvedJob(**_resolved_fields(spec, out, params, {})), params)
-            manifest.context = {**ctx, "_prepared": True}
-        write_job_manifest(out, manifest)
-        resolved = ResolvedJob(**_resolved_fields(spec, out, params, manifest.context)).model_dump(
-            mode="json"
-        )
-        t0 = time.perf_counter()
-        if executor is not None:
-            for raw in executor.run(resolved, todo, cancel):
-                rec = manifest.record(int(raw["trigger_index"]))
-                merged = FrameRecord.model_validate(
-                    {**raw, "attempts": rec.attempts + 1, "finished": now().isoformat()}
+    with hold_job_folder(out):  # before job.json is read: only the holder reads or writes it
+        identity = _identity(spec, params)
+        manifest: JobManifest | None = None
+        if (out / MANIFEST_NAME).exists():
+            manifest = read_job_manifest(out)
+            if manifest.spec.get("_identity") != identity:
+                raise JobError(
+                    f"{out} holds a job with another take, method, parameters, calibration or format: "
+                    "choose another --out folder (or delete that one)"
                 )
-                manifest.frames[str(merged.trigger_index)] = merged
-                write_job_manifest(out, manifest)
-                if progress is not None:
-                    progress(merged, manifest)
-    finally:
-        if executor is not None:
-            executor.close()
-    wall = time.perf_counter() - t0
-    manifest.summary = summarise(manifest, wall)
-    if todo:
-        manifest.summary["frames_per_s"] = len(todo) / wall if wall > 0 else None
-    _update_evaluation(manifest)
-    statuses = {manifest.record(i).status for i in selected}
-    manifest.status = "cancelled" if cancel.is_set() else ("complete" if statuses == {"done"} else "partial")
-    write_job_manifest(out, manifest)
-    return manifest
+        if manifest is None:
+            manifest = JobManifest(
+                take_id=take.manifest.take_id,
+                spec={**spec.model_dump(mode="json"), "_identity": identity},
+                params=params,
+                status="running",
+                created=now(),
+                updated=now(),
+                software=software_versions(),
+            )
+        manifest.spec = {**spec.model_dump(mode="json"), "_identity": identity}
+        for i in selected:
+            manifest.frames.setdefault(str(i), FrameRecord(trigger_index=i))
+        todo = [
+            i
+            for i in selected
+            if not (manifest.record(i).status == "done" and _outputs_exist(out, manifest.record(i)))
+        ]
+        log.info("job %s: %d frames selected, %d to do", out, len(selected), len(todo))
+        manifest.status = "running"
+        executor: LocalExecutor | RayExecutor | None = None
+        if todo:  # connect first: a wrong cluster address fails before anything is written
+            executor = (
+                RayExecutor(spec.ray_address) if spec.executor == "ray" else LocalExecutor(spec.workers)
+            )
+        t0 = time.perf_counter()
+        try:
+            if todo and not _prepared(out, manifest.context):
+                ctx = method.prepare(ResolvedJob(**_resolved_fields(spec, out, params, {})), params)
+                manifest.context = {**ctx, "_prepared": True}
+            write_job_manifest(out, manifest)
+            resolved = ResolvedJob(**_resolved_fields(spec, out, params, manifest.context)).model_dump(
+                mode="json"
+            )
+            t0 = time.perf_counter()
+            if executor is not None:
+                for raw in executor.run(resolved, todo, cancel):
+                    rec = manifest.record(int(raw["trigger_index"]))
+                    merged = FrameRecord.model_validate(
+                        {**raw, "attempts": rec.attempts + 1, "finished": now().isoformat()}
+                    )
+                    manifest.frames[str(merged.trigger_index)] = merged
+                    write_job_manifest(out, manifest)
+                    if progress is not None:
+                        progress(merged, manifest)
+        finally:
+            if executor is not None:
+                executor.close()
+        wall = time.perf_counter() - t0
+        manifest.summary = summarise(manifest, wall)
+        if todo:
+            manifest.summary["frames_per_s"] = len(todo) / wall if wall > 0 else None
+        _update_evaluation(manifest)
+        statuses = {manifest.record(i).status for i in selected}
+        manifest.status = (
+            "cancelled" if cancel.is_set() else ("complete" if statuses == {"done"} else "partial")
+        )
+        write_job_manifest(out, manifest)
+        return manifest
 
 
 def _prepared(out: Path, context: dict[str, Any]) -> bool:

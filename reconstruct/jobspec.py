@@ -1,9 +1,16 @@
-"""Job specs, presets and the job manifest (``job.json``) of :mod:`reconstruct.jobs`."""
+"""Job specs, presets, the job manifest (``job.json``) and the job folder's lock of :mod:`reconstruct.jobs`."""
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
+import shlex
+import socket
 import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -12,11 +19,12 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from capture.manifest import atomic_write_bytes
-from reconstruct.errors import JobError
+from reconstruct.errors import JobError, JobFolderInUse
 from reconstruct.methods import get_method, validate_params
 
 JOB_FORMAT_VERSION = 1
 MANIFEST_NAME = "job.json"
+LOCK_NAME = ".job.lock"
 
 Executor = Literal["local", "ray"]
 MeshFormat = Literal["ply", "obj", "glb"]
@@ -209,6 +217,69 @@ def read_job_manifest(out: Path) -> JobManifest:
         return JobManifest.model_validate(raw)
     except ValidationError as e:
         raise JobError(f"{path} is not a job manifest: {e}") from e
+
+
+class JobOwner(_Frozen):
+    """The run holding a job folder, as written into ``<out>/.job.lock`` once it has the lock."""
+
+    pid: int = Field(description="process id of the run")
+    host: str = Field(description="host the run is on")
+    since: datetime = Field(description="when it took the folder (UTC)")
+    command: list[str] = Field(description="its command line (sys.argv)")
+
+    def describe(self) -> str:
+        cmd = shlex.join([Path(self.command[0]).name, *self.command[1:]]) if self.command else "?"
+        return f"pid {self.pid} on host {self.host} since {self.since:%Y-%m-%d %H:%M:%S} UTC ({cmd})"
+
+
+@contextmanager
+def hold_job_folder(out: Path) -> Iterator[JobOwner]:
+    """Holds the job folder ``out`` for this run: an exclusive ``flock`` on ``<out>/.job.lock``, which says who
+    holds it. Raises JobFolderInUse, naming the holder, when another run (another process, or another call in
+    this one) has it. The kernel releases the lock when the process dies, even by SIGKILL, so a killed run
+    leaves nothing stale. The lock file is never deleted or replaced: the lock lives on its inode, and a new
+    file would let a second run lock that while the first still holds the old one."""
+    path = out / LOCK_NAME
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited by worker processes
+    except OSError as e:
+        raise JobError(f"cannot open {path} ({e}): the job folder must be writable by this user") from e
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as e:
+            owner = _read_owner(fd)
+            who = f"by {owner.describe()}" if owner else f"by another run (not yet named in {path})"
+            raise JobFolderInUse(
+                f"job folder {out} is in use {who}: wait for it or stop it; a killed run releases the folder "
+                "by itself",
+                folder=out,
+                pid=owner.pid if owner else None,
+                host=owner.host if owner else None,
+            ) from e
+        except OSError as e:
+            raise JobError(
+                f"cannot lock {path} ({e}): put the job folder on a file system with locks (local, NFSv4)"
+            ) from e
+        owner = JobOwner(pid=os.getpid(), host=socket.gethostname(), since=now(), command=list(sys.argv))
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, owner.model_dump_json().encode() + b"\n", 0)
+        try:
+            yield owner
+        finally:
+            os.ftruncate(fd, 0)  # free: nobody to name
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _read_owner(fd: int, tries: int = 20) -> JobOwner | None:
+    """Who holds the lock; None if it is still unwritten (the moment after the holder took the lock)."""
+    for _ in range(tries):
+        try:
+            return JobOwner.model_validate_json(os.pread(fd, 1 << 16, 0))
+        except ValidationError:
+            time.sleep(0.05)
+    return None
 
 
 def parse_frames(frames: str | None, available: list[int]) -> list[int]:

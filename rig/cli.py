@@ -330,20 +330,45 @@ def takes_verify(take: Annotated[Path, typer.Argument(help="take folder")], as_j
 
 @takes_app.command("recover")
 def takes_recover(
-    take: Annotated[Path, typer.Argument(help="take folder")], as_json: JsonOpt = False
+    take: Annotated[Path, typer.Argument(help="take folder")],
+    discard_originals: Annotated[
+        bool,
+        typer.Option(help="delete the files recover replaces instead of keeping them in <take>/originals/"),
+    ] = False,
+    as_json: JsonOpt = False,
 ) -> None:
-    """Rebuild what a crash left (summaries, index, manifest) and report exactly what was lost."""
+    """Rebuild what a crash or damage left (summaries, index, manifest), keep every intact frame, and report
+    exactly what was lost. Replaced files are kept in <take>/originals/ unless --discard-originals."""
     from dataclasses import asdict
 
     from capture.recover import recover
 
-    report = recover(take)
+    report = recover(take, discard_originals=discard_originals)
     if as_json:
         print(json.dumps(asdict(report), indent=2, default=str))
-    else:
-        console.print(f"recovered {take}")
-        for cam, r in report.cameras.items():
-            console.print(f"  {cam}: {escape(str(r))}")
+        return
+    if report.nothing_to_do:
+        console.print(f"[green]nothing to recover[/] {take}: the take is complete and every file is intact")
+        return
+    console.print(
+        f"recovered {take}: {report.frames_kept} frames kept, {report.frames_lost} unreadable in the files, "
+        f"{report.gaps_added} frames recorded as lost (gaps)"
+    )
+    for cam, r in report.cameras.items():
+        line = f"  {cam}: {r.frames_kept} kept, {r.frames_lost} lost in the file"
+        if r.messages_discarded:
+            line += f", {r.messages_discarded} messages of partial frames discarded"
+        if r.damaged_bytes:
+            line += f", {r.damaged_bytes} bytes unreadable"
+        console.print(escape(line))
+        for d in r.damage:
+            console.print(f"    [dim]{escape(d)}[/]")
+    kept = [o for r in report.cameras.values() for o in r.originals]
+    if kept:
+        console.print(
+            f"  the replaced originals are kept in {escape(str(Path(take) / 'originals'))}/ ({len(kept)} files): "
+            "delete the folder once `rig takes verify` and the take look right"
+        )
 
 
 # -- the daemon and its clients ------------------------------------------------------------------------------
@@ -398,10 +423,14 @@ def _print_status(status: dict[str, object]) -> None:
         table.add_column(col)
     assert isinstance(cams, dict)
     for cam_id, c in cams.items():
+        state = str(c.get("status", ""))
+        preparing = c.get("preparing")
+        if isinstance(preparing, dict):  # a starting camera: what it is doing (a first start takes minutes)
+            state += f": {preparing.get('message')} ({preparing.get('elapsed_s', 0):.0f} s)"
         table.add_row(
             cam_id,
             str(c.get("kind", "")),
-            str(c.get("status", "")),
+            escape(state),
             f"{c.get('fps', 0):.1f}",
             str(c.get("frames", 0)),
             str(c.get("sequence_gaps", 0)),

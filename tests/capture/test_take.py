@@ -177,8 +177,9 @@ def test_recover_after_crash(tmp_path: Path) -> None:
         w.write(frame(c, N, rng)[0])
     crashed = tmp_path / "crashed" / "take_001"
     shutil.copytree(tmp_path / "take_001", crashed)  # the files as a crash would leave them
+    originals = {c: (crashed / f"{c}.mcap").read_bytes() for c in CAMS}
     before = verify(crashed)
-    assert not before.ok and any("recover()" in p for p in before.problems)
+    assert not before.ok and any("rig takes recover" in p for p in before.problems)
     assert len(list(Take.open(crashed).frames("cam1"))) == N  # readable without summary
     report = recover(crashed)
     take = Take.open(crashed)
@@ -186,13 +187,14 @@ def test_recover_after_crash(tmp_path: Path) -> None:
     for c in CAMS:
         assert N <= report.cameras[c].frames_kept <= N + 1
         assert take.manifest.frame_counts[c] == report.cameras[c].frames_kept
-        assert not (crashed / f"{c}.mcap.orig").exists()
+        assert (crashed / "originals" / f"{c}.mcap").read_bytes() == originals[c]  # kept, untouched
         with (crashed / f"{c}.mcap").open("rb") as fh:
             assert make_reader(fh).get_summary() is not None
     assert len(list(take.sync_sets())) >= N
     after = verify(crashed)
     assert after.ok, after.problems
-    assert any("recovered after a crash" in n for n in after.notes)
+    assert any(n.startswith("recovered;") for n in after.notes)
+    assert any("originals/" in n for n in after.notes)
     w.close()
 
 
@@ -272,7 +274,9 @@ def test_recover_merges_a_restarted_cameras_parts(tmp_path: Path) -> None:
     w0.close(), w1.close()
     report = recover(crashed)
     assert report.cameras["cam1"].frames_kept == 20
-    assert sorted(p.name for p in crashed.iterdir()) == ["cam1.mcap", "index.json", "take.json"]
+    assert sorted(p.name for p in crashed.iterdir()) == ["cam1.mcap", "index.json", "originals", "take.json"]
+    # both unfinished files are kept as the crash left them; the merged parts' copies are gone
+    assert sorted(p.name for p in (crashed / "originals").iterdir()) == ["cam1.mcap", "cam1.part1.mcap"]
     take = Take.open(crashed)
     got = list(take.frames("cam1", decode=False))
     assert [f.trigger_index for f in got] == list(range(10)) + list(range(15, 25))

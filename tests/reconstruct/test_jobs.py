@@ -1,18 +1,30 @@
-"""Batch jobs on the local executor: manifest, resumability, a failing frame, spec checks."""
+"""Batch jobs on the local executor: manifest, resumability, a failing frame, spec checks, one run per folder."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
+import select
 import shutil
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+import psutil
 import pytest
 
 from capture.index import IndexEntry, add_entry, read_index, write_index
-from reconstruct.errors import JobError
+from reconstruct.errors import JobError, JobFolderInUse
 from reconstruct.jobs import BatchSpec, JobSpec, load_preset, parse_frames, read_job_manifest, run_job
+from reconstruct.jobspec import LOCK_NAME, JobOwner, hold_job_folder
 from reconstruct.meshdata import MeshData, read_mesh, write_mesh
 
 from .conftest import SimTakes
@@ -164,3 +176,115 @@ def test_a_bad_preset_names_file_and_field(tmp_path: Path) -> None:
     bad.write_text("kind: reconstruct-preset\nmethod: tsdf\nparams: {voxel_size_m: 0.006, trunc: 3}\n")
     with pytest.raises(JobError, match=r"bad.yaml.*trunc"):
         load_preset(bad)
+
+
+# ---------------------------------------------------------------- one run per job folder
+
+RIG = Path(sys.executable).parent / "rig"
+FAST = {"voxel_size_m": 0.02, "carve_free_space": False, "fill_unobserved": False, "depth_upsample": 1}
+
+# A real run in its own process that stops after its first frame (recorded in job.json) and keeps the folder.
+HOLDER = """
+import sys, threading
+from reconstruct.jobs import JobSpec, run_job
+
+def hold(rec, manifest):
+    print(rec.trigger_index, flush=True)
+    threading.Event().wait()
+
+run_job(JobSpec.model_validate_json(sys.argv[1]), progress=hold)
+"""
+
+
+@dataclass(frozen=True)
+class Holder:
+    proc: subprocess.Popen[str]
+    spec: JobSpec
+    first: int  # the trigger index it finished before stopping
+
+
+@pytest.fixture
+def holder(sim_takes: SimTakes, tmp_path: Path) -> Iterator[Holder]:
+    spec = JobSpec(take=sim_takes.subject, out=tmp_path / "job", calib="gt", workers=1, params=FAST)
+    with (tmp_path / "holder.log").open("w") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", HOLDER, spec.model_dump_json()],
+            stdout=subprocess.PIPE,
+            stderr=log,
+            text=True,
+            start_new_session=True,  # its own process group: its pool workers go with it at the end
+        )
+    try:
+        assert proc.stdout is not None
+        ready, _, _ = select.select([proc.stdout], [], [], 300)
+        line = proc.stdout.readline() if ready else ""
+        assert line.strip(), f"the first run reported no frame: {(tmp_path / 'holder.log').read_text()}"
+        yield Holder(proc, spec, int(line))
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # the run and its pool workers
+        proc.communicate(timeout=30)
+
+
+def test_a_second_process_is_refused_and_told_who_holds_the_folder(holder: Holder) -> None:
+    out = holder.spec.out
+    owner = JobOwner.model_validate_json((out / LOCK_NAME).read_text())
+    assert owner.pid == holder.proc.pid and owner.host == socket.gethostname() and owner.command[0] == "-c"
+    before = (out / "job.json").read_bytes()
+    assert json.loads(before)["frames"][str(holder.first)]["status"] == "done"
+    proc = subprocess.run(
+        [str(RIG), "reconstruct", str(holder.spec.take), "--out", str(out), "--calib", "gt"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert f"job folder {out} is in use by pid {holder.proc.pid} on host {owner.host} since" in proc.stderr
+    assert "wait for it or stop it" in proc.stderr and "Traceback" not in proc.stderr
+    assert (out / "job.json").read_bytes() == before  # the refused run wrote nothing
+    assert holder.proc.poll() is None  # and the first one runs on
+
+
+def test_a_killed_run_leaves_no_stale_lock_and_its_job_resumes(holder: Holder) -> None:
+    out = holder.spec.out
+    first = out / read_job_manifest(out).record(holder.first).outputs["mesh"]
+    mtime = first.stat().st_mtime_ns
+    workers = psutil.Process(holder.proc.pid).children(recursive=True)
+    holder.proc.send_signal(signal.SIGKILL)  # the run only: its pool workers live on for now
+    holder.proc.wait(30)
+    assert workers and all(w.is_running() for w in workers)
+    with hold_job_folder(out) as me:  # free although the killed run's workers are still alive
+        assert me.pid == os.getpid()
+    os.killpg(holder.proc.pid, signal.SIGKILL)
+    m = run_job(holder.spec)
+    assert m.status == "complete"
+    others = [i for i in (0, 1) if i != holder.first]
+    assert m.record(holder.first).attempts == 1 and first.stat().st_mtime_ns == mtime  # not done again
+    assert all(m.record(i).status == "done" and m.record(i).attempts == 1 for i in others)
+    assert read_job_manifest(out).status == "complete"
+
+
+def test_a_second_run_in_the_same_process_is_refused_before_job_json_is_read(
+    job_dir: Path, sim_takes: SimTakes
+) -> None:
+    other = JobSpec(take=sim_takes.subject, out=job_dir, calib="gt", params={"voxel_size_m": 0.01})
+    before = (job_dir / "job.json").read_bytes()
+    with hold_job_folder(job_dir), pytest.raises(JobFolderInUse) as e:
+        run_job(other)  # another spec: refused for the lock, not for the spec (job.json is not read yet)
+    assert e.value.pid == os.getpid() and e.value.folder == job_dir.resolve()
+    assert f"in use by pid {os.getpid()} on host {socket.gethostname()}" in str(e.value)
+    assert (job_dir / "job.json").read_bytes() == before
+    assert (job_dir / LOCK_NAME).read_text() == ""  # released: nobody named
+    with pytest.raises(JobError, match="another --out folder"):
+        run_job(other)  # the folder is free again: now the spec is checked
+
+
+def test_a_holder_that_has_not_named_itself_yet_still_refuses(sim_takes: SimTakes, tmp_path: Path) -> None:
+    out = tmp_path / "job"
+    out.mkdir()
+    with (out / LOCK_NAME).open("w") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)  # locked, owner not written yet
+        with pytest.raises(JobFolderInUse, match="in use by another run") as e:
+            run_job(JobSpec(take=sim_takes.subject, out=out, calib="gt"))
+    assert e.value.pid is None
+    assert not (out / "job.json").exists()

@@ -20,6 +20,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from capture.reader import Take
+from capture.recover import REASON_TAIL
 from capture.verify import verify
 from tests.rig.daemon.conftest import DaemonProc, start_daemon, stop_daemon, wait_for, wait_ready
 
@@ -226,6 +227,16 @@ def test_sigkill_everything_mid_take_then_recover(tmp_path: Path) -> None:
     assert len(list(take.sync_sets())) >= min(take.manifest.frame_counts.values()) - 1
     report = verify(take_dir)
     assert report.ok, report.problems
+    # every camera's loss (its unflushed tail, uneven end points) is a gap, and at most ~0.5 s of frames
+    triggers = sorted(take.index())
+    span = triggers[-1] - triggers[0] + 1
+    for cid in ("cam0", "cam1"):
+        gaps = [g for g in take.manifest.drops.gaps if g.camera_id == cid]
+        assert take.manifest.frame_counts[cid] + sum(g.count for g in gaps) == span, (cid, gaps)
+        tail = sum(g.count for g in gaps if g.reason == REASON_TAIL)
+        assert tail <= 0.5 * FPS + 6, (cid, tail)
+    assert take.manifest.sync_stats["sync_sets"] == len(triggers)
+    assert take.manifest.sync_stats["complete_sets"] == report.complete_sync_sets
 
 
 def test_free_space_guard_stops_the_take_cleanly(tmp_path: Path) -> None:

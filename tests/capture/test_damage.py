@@ -1,0 +1,125 @@
+"""The corruption campaign (benchmarks/bench_take_damage.py) as tests: every damage is reported by verify, recover
+keeps every intact frame byte for byte, every lost frame is a gap, and nothing outside the take changes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks.bench_take_damage import FRAMES, cases, hostile_manifests, make_take, run_case
+from capture.errors import TakeCorruptError, TakeFormatError
+from capture.index import read_index
+from capture.reader import Take
+from capture.recover import recover
+from capture.verify import verify
+
+CASES = cases()
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("name,cam,damage,crash", CASES, ids=[c[0] for c in CASES])
+def test_damaged_file_is_reported_and_every_intact_frame_recovered(
+    tmp_path: Path, name: str, cam: str, damage: object, crash: bool
+) -> None:
+    r = run_case(tmp_path, name, cam, damage, crash)  # type: ignore[arg-type]
+    assert r["verify_reported"], f"{name}: verify passed a damaged file"
+    assert r["intact_lost"] == 0, r
+    assert r["kept_with_changed_bytes"] == 0, r
+    assert r["accounted"], f"{name}: frames kept + frames in gaps != {FRAMES}: {r}"
+    assert r["verify_after_ok"], r
+    assert not r["written_outside"]
+    assert r["original_kept"] and not r["nothing_to_do"]
+
+
+def test_hostile_or_missing_manifests_are_refused_and_nothing_outside_changes(tmp_path: Path) -> None:
+    rows = hostile_manifests(tmp_path)
+    assert len(rows) == 6
+    for r in rows:
+        assert r["verify_reported"] and r["recover_refused"] and not r["written_outside"], r
+    by = {r["case"]: r["message"] for r in rows}
+    assert "not a safe file name" in by["camera id ../outside/victim"]
+    assert "is not readable JSON" in by["garbage take.json"]
+
+
+def test_a_clean_complete_take_has_nothing_to_recover(tmp_path: Path) -> None:
+    take_dir = make_take(tmp_path)
+    before = {p.name: p.read_bytes() for p in take_dir.iterdir() if p.is_file()}
+    report = recover(take_dir)
+    assert report.nothing_to_do and not report.cameras
+    assert {p.name: p.read_bytes() for p in take_dir.iterdir() if p.is_file()} == before
+
+
+def test_damaged_or_hostile_index_is_reported_and_rebuilt(tmp_path: Path) -> None:
+    take_dir = make_take(tmp_path)
+    idx = take_dir / "index.json"
+    good = json.loads(idx.read_text())
+    idx.write_bytes(b"garbage")
+    assert any("index.json is unreadable" in p for p in verify(take_dir).problems)
+    body = dict(good)
+    body["sets"] = [dict(s) for s in good["sets"]]
+    body["sets"][0] = {"trigger_index": 0, "frames": {"../outside/victim": {"record": 0, "log_time_ns": 1}}}
+    idx.write_text(json.dumps(body))
+    problems = verify(take_dir).problems
+    assert any("names camera '../outside/victim'" in p for p in problems), problems
+    with pytest.raises(TakeFormatError, match=r"no camera '\.\./outside/victim'"):  # never opened as a path
+        Take.open(take_dir).sync_set(0)
+    idx.unlink()
+    report = recover(take_dir)  # a complete take with its index gone: the files are clean, the index rebuilt
+    assert report.nothing_to_do
+    assert read_index(take_dir) is None
+    assert len(Take.open(take_dir).index()) == FRAMES  # rebuilt from the files when read
+
+
+def test_incomplete_sync_sets_are_counted(tmp_path: Path) -> None:
+    take_dir = make_take(tmp_path, crash=True)
+    p = take_dir / "cam1.mcap"
+    with p.open("r+b") as fh:
+        fh.truncate(p.stat().st_size // 2)
+    recover(take_dir)
+    report = verify(take_dir)
+    assert report.ok, report.problems
+    assert report.sync_sets == FRAMES and report.complete_sync_sets < FRAMES
+    assert any("sync sets are incomplete" in n and "cam1" in n for n in report.notes), report.notes
+    m = Take.open(take_dir).manifest
+    assert m.sync_stats["complete_sets"] == report.complete_sync_sets
+    assert m.sync_stats["missing_per_camera"]["cam1"] == FRAMES - report.complete_sync_sets
+    tail = [g for g in m.drops.gaps if g.camera_id == "cam1"]
+    assert sum(g.count for g in tail) + m.frame_counts["cam1"] == FRAMES
+
+
+def test_recover_without_space_for_its_copy_leaves_the_original_untouched(tmp_path: Path) -> None:
+    """The copy recover writes beside a file cannot be written (a file-size limit stands in for a full disk):
+    recover says what to do and the damaged original stays exactly where and as it was."""
+    take_dir = make_take(tmp_path, crash=True)
+    before = {p.name: p.read_bytes() for p in take_dir.iterdir() if p.is_file()}
+    code = (
+        "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000)); "
+        "from capture.recover import recover; recover(sys.argv[1])"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    out = subprocess.run([sys.executable, "-c", code, str(take_dir)], capture_output=True, text=True, env=env)
+    assert out.returncode != 0
+    assert "cannot write the recovered copy" in out.stderr and "the original is untouched" in out.stderr
+    assert {p.name: p.read_bytes() for p in take_dir.iterdir() if p.is_file()} == before
+    assert not (take_dir / "originals").exists()
+    report = recover(take_dir)  # with room again it goes through
+    assert report.frames_kept == 2 * FRAMES
+
+
+def test_a_crafted_camera_id_never_becomes_a_path(tmp_path: Path) -> None:
+    take_dir = make_take(tmp_path, crash=True)
+    (tmp_path / "outside").mkdir()
+    victim = tmp_path / "outside" / "victim.mcap"
+    victim.write_bytes(b"keep")
+    m = json.loads((take_dir / "take.json").read_text())
+    m["cameras"][0]["camera_id"] = "../outside/victim"
+    (take_dir / "take.json").write_text(json.dumps(m))
+    with pytest.raises(TakeCorruptError, match="not a safe file name"):
+        recover(take_dir)
+    assert victim.read_bytes() == b"keep"
