@@ -11,7 +11,7 @@ import numpy as np
 
 from capture.reader import Take
 from reconstruct.errors import GroundTruthError, JobError
-from reconstruct.jobspec import read_job_manifest, write_job_manifest
+from reconstruct.jobspec import hold_job_folder, read_job_manifest, write_job_manifest
 from reconstruct.meshdata import MeshData, read_mesh
 from reconstruct.metrics import DEFAULT_SAMPLES, DEFAULT_SEED, evaluate
 
@@ -84,25 +84,28 @@ def evaluate_job(
     """Metrics of every done frame of a job folder against ``gt_take``; written into ``job.json`` too.
     Returns ``{"frames": {trigger_index: metrics}, "summary": ...}``."""
     job_dir = Path(job_dir)
-    manifest = read_job_manifest(job_dir)
-    done = [r for r in manifest.frames.values() if r.status == "done" and "mesh" in r.outputs]
-    if not done:
-        raise JobError(f"job {job_dir} has no finished frames to evaluate: run 'rig reconstruct' first")
-    per_frame: dict[str, dict[str, Any]] = {}
-    for n, rec in enumerate(sorted(done, key=lambda r: r.trigger_index)):
-        m = evaluate_frame(job_dir, rec.outputs["mesh"], gt_take, rec.trigger_index, n_samples, seed)
-        per_frame[str(rec.trigger_index)] = m
-        manifest.frames[str(rec.trigger_index)].metrics = m
-        if progress is not None:
-            progress(n + 1, len(done))
-    summary = summarise_metrics(list(per_frame.values()))
-    manifest.evaluation = {
-        "gt_take": str(Path(gt_take).resolve()),
-        "samples": n_samples,
-        "seed": seed,
-        "conventions": "accuracy = reconstruction->truth, completeness = truth->reconstruction, "
-        "chamfer = their mean (cm); fscore/completeness@1cm on closest-point distances",
-        "summary": summary,
-    }
-    write_job_manifest(job_dir, manifest)
-    return {"frames": per_frame, "summary": summary}
+    if not job_dir.is_dir():
+        raise JobError(f"{job_dir} is not a folder: pass a job folder written by 'rig reconstruct'")
+    with hold_job_folder(job_dir):  # job.json is written by one process at a time (a running job holds it)
+        manifest = read_job_manifest(job_dir)
+        done = [r for r in manifest.frames.values() if r.status == "done" and "mesh" in r.outputs]
+        if not done:
+            raise JobError(f"job {job_dir} has no finished frames to evaluate: run 'rig reconstruct' first")
+        per_frame: dict[str, dict[str, Any]] = {}
+        for n, rec in enumerate(sorted(done, key=lambda r: r.trigger_index)):
+            m = evaluate_frame(job_dir, rec.outputs["mesh"], gt_take, rec.trigger_index, n_samples, seed)
+            per_frame[str(rec.trigger_index)] = m
+            manifest.frames[str(rec.trigger_index)].metrics = m
+            if progress is not None:
+                progress(n + 1, len(done))
+        summary = summarise_metrics(list(per_frame.values()))
+        manifest.evaluation = {
+            "gt_take": str(Path(gt_take).resolve()),
+            "samples": n_samples,
+            "seed": seed,
+            "conventions": "accuracy = reconstruction->truth, completeness = truth->reconstruction, "
+            "chamfer = their mean (cm); fscore/completeness@1cm on closest-point distances",
+            "summary": summary,
+        }
+        write_job_manifest(job_dir, manifest)
+        return {"frames": per_frame, "summary": summary}

@@ -9,7 +9,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -56,6 +56,14 @@ StateOpt = Annotated[
 def log_file() -> Path:
     base = Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "rigcap"
     return base / "rig.log"
+
+
+def _verdict(stage: dict[str, Any]) -> str:
+    """A demo stage's verify result in a few words: verified (with its notes, e.g. incomplete sync sets)."""
+    if not stage["verified"]:
+        return "PROBLEMS: " + "; ".join(stage["problems"])
+    notes = stage.get("notes") or []
+    return "verified" + (" (" + "; ".join(notes) + ")" if notes else "")
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -191,14 +199,14 @@ def demo(
     table.add_row(
         "recorded take (daemon)",
         f"{rec['take']}: {rec['seconds']:.0f} s, frames {rec['frames']}, {rec['drops']} drops, "
-        f"{rec['sync_sets']} sync sets (spread max {rec['sync_spread_max_us']} us), "
-        f"{'verified' if rec['verified'] else 'PROBLEMS: ' + '; '.join(rec['problems'])}",
+        f"{rec['sync_sets']} sync sets ({rec['complete_sync_sets']} complete; spread max "
+        f"{rec['sync_spread_max_us']} us), {_verdict(rec)}",
     )
     take = report["stages"]["sim_take"]
     table.add_row(
         "simulated take",
-        f"{take['take']}: {sum(take['frames'].values())} frames, {take['sync_sets']} sync sets, "
-        f"{'verified' if take['verified'] else 'PROBLEMS: ' + '; '.join(take['problems'])}",
+        f"{take['take']}: {sum(take['frames'].values())} frames, {take['sync_sets']} sync sets "
+        f"({take['complete_sync_sets']} complete), {_verdict(take)}",
     )
     cal = report["stages"].get("calibrate")
     if cal is not None:

@@ -126,7 +126,9 @@ def run_demo(
         "seconds": round(time.perf_counter() - t0, 2),
         "verified": check.ok,
         "problems": check.problems,
+        "notes": check.notes,
         "sync_sets": check.sync_sets,
+        "complete_sync_sets": check.complete_sync_sets,
     }
     report["stages"]["reconstruct"] = _reconstruct(
         out / "takes" / "demo-subject", out / "reconstruct", calib, progress
@@ -171,7 +173,9 @@ def _record(
         "drops": last["drops"],
         "verified": check.ok,
         "problems": check.problems,
+        "notes": check.notes,
         "sync_sets": check.sync_sets,
+        "complete_sync_sets": check.complete_sync_sets,
         "sync_spread_max_us": None
         if check.sync_spread_max_s is None
         else round(check.sync_spread_max_s * 1e6, 1),

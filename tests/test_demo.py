@@ -33,9 +33,12 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     assert rec["verified"], rec["problems"]
     assert rec["drops"] == 0 and set(rec["frames"].values()) == {90}  # 3 s at 30 fps, every camera
     assert rec["sync_sets"] == 90 and rec["sync_spread_max_us"] < 1000
+    # incomplete sync sets are never silent: counted, and named in the verdict's notes
+    assert rec["complete_sync_sets"] == 90 or any("sync sets are incomplete" in n for n in rec["notes"])
     take = report["stages"]["sim_take"]
     assert take["verified"], take["problems"]
     assert take["sync_sets"] == 2 and set(take["frames"]) == {"cam0", "cam1", "cam2", "cam3"}
+    assert take["complete_sync_sets"] == 2
     rec3d = report["stages"]["reconstruct"]
     assert rec3d["status"] == "complete" and rec3d["frames"] == 2
     assert rec3d["chamfer_cm"] < 1.0 and rec3d["fscore@1cm"] > 0.8  # TSDF fusion against the true surface

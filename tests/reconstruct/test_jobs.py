@@ -288,3 +288,15 @@ def test_a_holder_that_has_not_named_itself_yet_still_refuses(sim_takes: SimTake
             run_job(JobSpec(take=sim_takes.subject, out=out, calib="gt"))
     assert e.value.pid is None
     assert not (out / "job.json").exists()
+
+
+def test_evaluating_a_job_folder_another_run_holds_is_refused(job_dir: Path, sim_takes: SimTakes) -> None:
+    """`rig eval` rewrites job.json too: it waits its turn like a run does, and leaves the file as it was."""
+    from reconstruct.evaluation import evaluate_job
+
+    before = (job_dir / "job.json").read_bytes()
+    with hold_job_folder(job_dir), pytest.raises(JobFolderInUse):
+        evaluate_job(job_dir, sim_takes.subject)
+    assert (job_dir / "job.json").read_bytes() == before
+    with pytest.raises(JobError, match="is not a folder"):
+        evaluate_job(job_dir / "missing", sim_takes.subject)
