@@ -38,12 +38,15 @@ W, H = 80, 60
 N_CHUNKS = 6  # a chunk is closed every 0.5 s of rig time (the first also holds the channel records)
 
 
-def make_take(root: Path, *, crash: bool = False) -> Path:
+def make_take(
+    root: Path, *, crash: bool = False, frames: int = FRAMES, size: tuple[int, int] = (W, H)
+) -> Path:
     """A 2-camera take of incompressible depth (so chunks hold real bytes); ``crash``: left as a killed writer
     leaves it (status recording, no summaries)."""
     rng = np.random.default_rng(7)
-    K = [[60.0, 0.0, 40.0], [0.0, 60.0, 30.0], [0.0, 0.0, 1.0]]
-    intr = StreamIntrinsics(width=W, height=H, K=K, dist=[0.0] * 5)
+    w_, h_ = size
+    K = [[60.0, 0.0, w_ / 2], [0.0, 60.0, h_ / 2], [0.0, 0.0, 1.0]]
+    intr = StreamIntrinsics(width=w_, height=h_, K=K, dist=[0.0] * 5)
     T = np.eye(4).tolist()
     cams = [
         CameraStream(camera_id=c, colour_encoding="jpeg", colour=intr, depth=intr, T_world_cam=T)
@@ -52,14 +55,14 @@ def make_take(root: Path, *, crash: bool = False) -> Path:
     w = TakeWriter.create(
         root, "take", rig_config={"cameras": [{"id": c, "fps": 30.0} for c in CAMS]}, cameras=cams
     )
-    for i in range(FRAMES):
+    for i in range(frames):
         for k, c in enumerate(CAMS):
-            img = np.full((H, W, 3), (i * 7 + k * 50) % 255, np.uint8)
+            img = np.full((h_, w_, 3), (i * 7 + k * 50) % 255, np.uint8)
             jpg = cv2.imencode(".jpg", img)[1].tobytes()
             t = 10.0 + i / 30.0 + k * 1e-5
             w.write(
                 FrameRecord(
-                    c, i, 1, i, t, t, t, 8000.0, "jpeg", jpg, rng.integers(0, 9000, (H, W), np.uint16)
+                    c, i, 1, i, t, t, t, 8000.0, "jpeg", jpg, rng.integers(0, 9000, (h_, w_), np.uint16)
                 )
             )
     if crash:
@@ -290,9 +293,48 @@ def hostile_manifests(root: Path) -> list[dict[str, Any]]:
     return out
 
 
+def throughput(root: Path, repeats: int = 3) -> dict[str, Any]:
+    """Verify and recover speed on a take, against the mcap library's own reader checking every chunk's CRC
+    (``make_reader(validate_crcs=True)``, every message) in the same run."""
+    from mcap.reader import make_reader
+
+    big = {"frames": 150, "size": (320, 200)}  # 5 s at 30 Hz, 128 kB of incompressible depth per frame
+    take_dir = make_take(root, crash=False, **big)  # type: ignore[arg-type]
+    size = sum(p.stat().st_size for p in take_dir.glob("*.mcap"))
+
+    def library() -> None:
+        for p in take_dir.glob("*.mcap"):
+            with p.open("rb") as fh:
+                for _ in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False):
+                    pass
+
+    def best(fn: Callable[[], Any]) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    t_lib = best(library)
+    t_verify = best(lambda: verify(take_dir))
+    crashed = make_take(root / "crashed", crash=True, **big)  # type: ignore[arg-type]
+    t0 = time.perf_counter()
+    recover(crashed)
+    t_recover = time.perf_counter() - t0
+    return {
+        "take_mb": round(size / 1e6, 2),
+        "mcap_reader_crc_mb_s": round(size / 1e6 / t_lib, 1),
+        "verify_mb_s": round(size / 1e6 / t_verify, 1),
+        "verify_vs_mcap_reader": round(t_verify / t_lib, 2),
+        "recover_crash_left_mb_s": round(size / 1e6 / t_recover, 1),
+    }
+
+
 def run() -> dict[str, Any]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        speed = throughput(Path(tmp) / "speed")
         for i, (name, cam, damage, crash) in enumerate(cases()):
             rows.append(run_case(Path(tmp) / f"c{i}", name, cam, damage, crash))
         hostile = hostile_manifests(Path(tmp) / "hostile")
@@ -308,6 +350,7 @@ def run() -> dict[str, Any]:
         "unaccounted": sum(not r["accounted"] for r in rows),
         "verify_fails_after_recover": sum(not r["verify_after_ok"] for r in rows),
         "recover_s_max": max(r["recover_s"] for r in rows),
+        "speed": speed,
         "damage": rows,
         "hostile_manifests": hostile,
     }

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import statistics
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.records import Channel, Message
+
 from capture.errors import TakeFormatError
 from capture.index import read_index
-from capture.mcapio import ScanResult, camera_channels, has_summary, iter_records_tolerant
+from capture.mcapio import ScanResult, camera_channels, has_summary, iter_records_tolerant, topic
 from capture.reader import Take, frames_from_messages
 from capture.recover import ORIGINALS_DIR
 
@@ -42,6 +45,37 @@ class VerifyReport:
     @property
     def ok(self) -> bool:
         return not self.problems
+
+
+class _SampleTap:
+    """Passes a file's messages through, keeping those of the frames a decode sample will look at: the first,
+    the middle and the last (the middle known when the file's summary says how many frames it holds)."""
+
+    def __init__(self, messages: Iterator[tuple[Channel, Message]], res: ScanResult, camera_id: str) -> None:
+        self.messages, self.res, self.meta = messages, res, topic(camera_id, "meta")
+        self.kept: dict[int, list[tuple[Channel, Message]]] = {}
+
+    def __iter__(self) -> Iterator[tuple[Channel, Message]]:
+        want: set[int] | None = None
+        record, current = -1, []  # the frame being read, and its messages
+        tail: tuple[int, list[tuple[Channel, Message]]] | None = None  # the newest frame outside ``want``
+        for ch, m in self.messages:
+            if want is None:
+                counts = self.res.summary_counts
+                n = next((v for k, v in counts.items() if (c := self.res.summary_channels.get(k)) is not None
+                          and c.topic == self.meta), None)  # fmt: skip
+                want = {0} if n is None else {0, n // 2}
+            if m.sequence != record:
+                record = m.sequence
+                if record in want:
+                    current = self.kept.setdefault(record, [])
+                else:
+                    current = []
+                    tail = (record, current)
+            current.append((ch, m))
+            yield ch, m
+        if tail is not None:
+            self.kept.setdefault(tail[0], tail[1])
 
 
 def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
@@ -89,10 +123,10 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
             continue
         # first pass: every chunk checked, each frame's numbers kept (not its images: a take can be large)
         res = ScanResult(path=path, file_size=path.stat().st_size)
-        messages = iter_records_tolerant(path, res, fallback_channels=camera_channels(cid))
+        tap = _SampleTap(iter_records_tolerant(path, res, fallback_channels=camera_channels(cid)), res, cid)
         frames = [
             (f.record, f.log_time_ns, f.rig_ts_s, f.trigger_index, f.sequence)
-            for f in frames_from_messages(cid, messages, decode=False)
+            for f in frames_from_messages(cid, iter(tap), decode=False)
         ]
         total += len(frames)
         frames_by_cam[cid] = {f[0]: (f[1], f[2], f[3]) for f in frames}
@@ -126,12 +160,15 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
         picks = picks[:sample]
         ok = 0
         want = {frames[i][0] for i in picks}
-        again = ScanResult(path=path, file_size=res.file_size)
-        picked = (
-            (c, x)
-            for c, x in iter_records_tolerant(path, again, fallback_channels=camera_channels(cid))
-            if x.sequence in want
-        )
+        if want <= set(tap.kept):  # kept on the way (the file's summary said how many frames it holds)
+            picked: Iterator[tuple[Channel, Message]] = (cm for r in sorted(want) for cm in tap.kept[r])
+        else:  # a second pass for the sample (a file without summary)
+            again = ScanResult(path=path, file_size=res.file_size)
+            picked = (
+                (c, x)
+                for c, x in iter_records_tolerant(path, again, fallback_channels=camera_channels(cid))
+                if x.sequence in want
+            )
         full = {f.record: f for f in frames_from_messages(cid, picked)}
         for i in picks:
             f = full.get(frames[i][0])

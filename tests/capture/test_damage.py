@@ -7,11 +7,17 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
-from benchmarks.bench_take_damage import FRAMES, cases, hostile_manifests, make_take, run_case
+from benchmarks.bench_take_damage import CAMS, FRAMES, cases, hostile_manifests, make_take, run_case
+from capture.manifest import CameraStream, StreamIntrinsics
+from capture.records import FrameRecord
+from capture.writer import TakeWriter
 from capture.errors import TakeCorruptError, TakeFormatError
 from capture.index import read_index
 from capture.reader import Take
@@ -123,3 +129,31 @@ def test_a_crafted_camera_id_never_becomes_a_path(tmp_path: Path) -> None:
     with pytest.raises(TakeCorruptError, match="not a safe file name"):
         recover(take_dir)
     assert victim.read_bytes() == b"keep"
+
+
+@pytest.mark.parametrize("closed", [True, False], ids=["finished file", "file without summary"])
+def test_verify_decodes_its_sample_in_one_pass_or_two(tmp_path: Path, closed: bool) -> None:
+    """The sample (first, middle, last frame) is decoded whether or not the file says how many frames it holds;
+    a frame written with bytes that are no image (its CRC holds: the writer wrote them) is reported."""
+    intr = StreamIntrinsics(width=8, height=6, K=[[5.0, 0, 4], [0, 5.0, 3], [0, 0, 1]])
+    cams = [CameraStream(camera_id=c, colour_encoding="jpeg", colour=intr) for c in CAMS]
+    w = TakeWriter.create(tmp_path, "t", rig_config={}, cameras=cams)
+    jpg = cv2.imencode(".jpg", np.zeros((6, 8, 3), np.uint8))[1].tobytes()
+    for i in range(21):
+        for c in CAMS:
+            rec = FrameRecord(c, i, 1, i, i / 30, i / 30, i / 30, None, "jpeg", jpg, None)
+            w.write(
+                replace(rec, colour_data=b"not a jpeg") if (c, i) in {("cam0", 10), ("cam1", 20)} else rec
+            )
+    w.flush()
+    if closed:
+        w.close()
+    report = verify(tmp_path / "t")
+    bad = [p for p in report.problems if "does not decode" in p]
+    assert bad == ["cam0: frame 10 does not decode to the declared image",
+                   "cam1: frame 20 does not decode to the declared image"], report.problems  # fmt: skip
+    assert report.cameras["cam0"].sampled == 3 and report.cameras["cam0"].decoded_ok == 2
+    if not closed:
+        for f in w._files.values():
+            f.fh.close()
+            f.closed = True
