@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 
 from benchmarks.bench_take_damage import CAMS, FRAMES, cases, hostile_manifests, make_take, run_case
-from capture.manifest import CameraStream, StreamIntrinsics
-from capture.records import FrameRecord
-from capture.writer import TakeWriter
 from capture.errors import TakeCorruptError, TakeFormatError
 from capture.index import read_index
+from capture.manifest import CameraStream, StreamIntrinsics
 from capture.reader import Take
+from capture.records import FrameRecord
 from capture.recover import recover
 from capture.verify import verify
+from capture.writer import TakeWriter
 
 CASES = cases()
 REPO = Path(__file__).resolve().parents[2]
