@@ -17,7 +17,7 @@ import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from mcap.records import Channel, Message
@@ -58,6 +58,7 @@ from capture.writer import (
 
 log = logging.getLogger(__name__)
 
+OriginalsMode = Literal["keep", "damaged", "discard"]
 ORIGINALS_DIR = "originals"  # inside the take: the files recover() replaced, as they were
 REASON_DAMAGED = "unreadable in the file (damaged or torn: see recovery)"
 REASON_TAIL = "lost at the end of the take (not yet on disk when the recording stopped)"
@@ -228,7 +229,19 @@ class _FileState:
     expected_frames: int | None  # frames the file's own summary says it holds (a finished file)
 
 
-def _repair_file(take_dir: Path, cam: CameraStream, path: Path, discard: bool) -> _FileState:
+def _only_unfinished(res: ScanResult) -> bool:
+    """The file is as a writer stopped mid-take leaves it and nothing else: complete chunks, at most a torn tail
+    (the chunk being written, unreadable anyway), no summary; no damage inside, nothing that disagrees."""
+    return (
+        all(d.end >= res.file_size for d in res.damage)
+        and not res.index_problems
+        and res.summary_ok is not False
+        and res.data_crc_ok is not False
+        and not res.unknown_channel_messages
+    )
+
+
+def _repair_file(take_dir: Path, cam: CameraStream, path: Path, originals_mode: OriginalsMode) -> _FileState:
     cid = cam.camera_id
     res = scan(path, fallback_channels=camera_channels(cid))
     static, kept, discarded = _complete_messages(res, cid)
@@ -258,6 +271,7 @@ def _repair_file(take_dir: Path, cam: CameraStream, path: Path, discard: bool) -
                 "untouched: free some space and run recover again",
                 path=path,
             ) from e
+        discard = originals_mode == "discard" or (originals_mode == "damaged" and _only_unfinished(res))
         kept_at = _keep_original(take_dir, path, discard)
         os.replace(tmp, path)
         fsync_dir(take_dir)
@@ -362,12 +376,14 @@ class CameraResult:
 
 
 def recover_camera_files(
-    take_dir: Path, cam: CameraStream, *, discard_originals: bool = False
+    take_dir: Path, cam: CameraStream, *, originals: OriginalsMode = "keep"
 ) -> CameraResult:
     """Makes one camera's MCAP clean (rewritten from its complete frames when it is not), merges the
     continuation parts a worker restart left (``<cam>.part<k>.mcap``) into it, and summarises what it holds:
     frames, the index, and every gap (frames lost in the file, device sequence gaps, reconnects and restarts
-    counted from the time they span)."""
+    counted from the time they span). ``originals``: what becomes of a file that is written again: ``keep`` (in
+    ``originals/``), ``discard``, or ``damaged`` (kept only when it held more than a writer stopped mid-take
+    leaves: damage inside, a wrong summary or index)."""
     cid = validate_take_id(cam.camera_id)
     _finish_merge(take_dir, cid)
     mcap_path = part_path(take_dir, cid, 0)
@@ -375,7 +391,7 @@ def recover_camera_files(
     if not mcap_path.exists():
         raise TakeCorruptError(f"{mcap_path} is missing: nothing to recover for {cid}", path=mcap_path)
     files = [mcap_path, *continuation_parts(take_dir, cid)]
-    states = [_repair_file(take_dir, cam, f, discard_originals) for f in files]
+    states = [_repair_file(take_dir, cam, f, originals) for f in files]
     per_file = [s.frames for s in states]
     offsets = [
         int(o)
@@ -398,7 +414,7 @@ def recover_camera_files(
                     reason = "camera worker restarted (continued in a new part)"
                     lost = _frames_between(prev, fr, period)
                 elif fr.session != prev.session:
-                    reason = "camera disconnected (reconnected as a new session)"
+                    reason = "camera disconnected or its pipeline reopened (a new session)"
                     lost = _frames_between(prev, fr, period) - max(0, in_file)
                 else:
                     reason, lost = "sequence gap", fr.sequence - prev.sequence - 1 - max(0, in_file)
@@ -449,12 +465,14 @@ def recover_camera_files(
 
 
 def recover_camera(take_dir: Path, camera_id: str) -> tuple[CameraRecovery, CameraSummary]:
-    """:func:`recover_camera_files` for a camera of the take's manifest (the daemon's commit uses it)."""
+    """:func:`recover_camera_files` for a camera of the take's manifest, as the daemon's commit uses it: the file a
+    worker stopped mid-take left (killed, restarted, a write error) is replaced by its clean copy, and kept in
+    ``originals/`` only if it held damage (a take is not doubled on disk by every worker restart)."""
     m = read_manifest(take_dir)
     cam = next((c for c in m.cameras if c.camera_id == camera_id), None)
     if cam is None:
         raise TakeFormatError(f"no camera {camera_id!r} in take {m.take_id}")
-    r = recover_camera_files(take_dir, cam)
+    r = recover_camera_files(take_dir, cam, originals="damaged")
     return r.recovery, r.summary
 
 
@@ -547,7 +565,8 @@ def recover(path: Path | str, *, discard_originals: bool = False) -> RecoverRepo
         return RecoverReport(take_id=m.take_id, nothing_to_do=True)
     results: dict[str, CameraResult] = {}
     for cam in m.cameras:
-        results[cam.camera_id] = recover_camera_files(take_dir, cam, discard_originals=discard_originals)
+        mode: OriginalsMode = "discard" if discard_originals else "keep"
+        results[cam.camera_id] = recover_camera_files(take_dir, cam, originals=mode)
     index: SyncIndex = {}
     for cid, r in results.items():
         for t, e in r.summary.index:

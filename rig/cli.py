@@ -481,12 +481,7 @@ def record_start(
         while result.get("state") == "recording" or (result.get("recording") or {}).get("take") == take:
             time.sleep(0.5)
             result = client.get("/api/status")
-        last = result.get("last_take") or {}
-        if as_json:
-            print(json.dumps(last, indent=2))
-        else:
-            console.print(f"take {escape(str(last.get('take')))} committed ({last.get('reason')}): "
-                          f"frames {last.get('frames')}, drops {last.get('drops')} -> {escape(str(last.get('path')))}")  # fmt: skip
+        _show_last_take(result.get("last_take") or {}, as_json)
         return
     if as_json:
         print(json.dumps(result.get("recording"), indent=2))
@@ -499,12 +494,27 @@ def record_start(
 def record_stop(url: UrlOpt = None, state_dir: StateOpt = None, as_json: JsonOpt = False) -> None:
     """Stop the take: every camera drains, the files and the manifest are committed."""
     result = _client(url, state_dir, timeout_s=120.0).post("/api/record/stop")
-    last = result.get("last_take") or {}
+    _show_last_take(result.get("last_take") or {}, as_json)
+
+
+def _show_last_take(last: dict[str, Any], as_json: bool) -> None:
+    """What the last take committed; a commit that failed says so and what to do, and exits 1."""
+    failed = last.get("status") == "commit_failed"
     if as_json:
         print(json.dumps(last, indent=2))
+    elif failed:
+        err_console.print(f"[red]take {escape(str(last.get('take')))} was NOT committed[/]: "
+                          f"{escape(str(last.get('error')))}")  # fmt: skip
     else:
-        console.print(f"take {escape(str(last.get('take')))} committed: frames {last.get('frames')}, "
-                      f"drops {last.get('drops')} -> {escape(str(last.get('path')))}")  # fmt: skip
+        sets = last.get("sync_sets") or {}
+        console.print(f"take {escape(str(last.get('take')))} committed ({last.get('reason')}): "
+                      f"frames {last.get('frames')}, drops {last.get('drops')}, sync sets "
+                      f"{sets.get('complete_sets')}/{sets.get('expected_sets')} complete "
+                      f"-> {escape(str(last.get('path')))}")  # fmt: skip
+        for cam, err in (last.get("errors") or {}).items():
+            console.print(f"  [red]{escape(str(cam))}: {escape(str(err))}[/]")
+    if failed:
+        raise typer.Exit(1)
 
 
 @app.command()

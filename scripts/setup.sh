@@ -45,3 +45,31 @@ mkdir -p "$ANNY_CACHE_DIR"
 # the compiled fusion kernels (Numba) are compiled once into their cache beside the modules (~30 s the first
 # time, ~3 s to check later), so no job, test or demo process compiles them again
 .venv/bin/python -c "from reconstruct.tsdfkernels import compile_kernels; compile_kernels()"
+
+# what a first start of the default rig needs, built once (~3 min the first time, ~2 s to check later), so no
+# camera worker builds it: the anny body model's cache, and every camera's live clip (rig/backends/sim.py) in
+# the clip cache of this checkout (RIGCAP_CACHE, which the daemon tests use too): 8 frames for `rig daemon` and
+# `rig demo`, 4 for the daemon tests (CLIP_FRAMES in tests/rig/daemon/conftest.py)
+export RIGCAP_CACHE="${RIGCAP_CACHE:-$PWD/.cache}"
+.venv/bin/python - <<'EOF'
+import os
+from pathlib import Path
+
+from rig.backends.sim import DEFAULT_CLIP_FRAMES, warm_clips
+from rig.config import load_rig_config
+
+if not any(Path(os.environ["ANNY_CACHE_DIR"]).glob("v*/*.safetensors")):
+    print("setup: building the anny body model's cache (first time: a minute or two)", flush=True)
+    from rig.sim.body import anny_model
+
+    anny_model()
+config = Path("configs/rigs/sim-4cam.yaml")
+rig = load_rig_config(config)
+for frames in (DEFAULT_CLIP_FRAMES, 4):
+
+    def said(phase: str, done: int | None, total: int | None, frames: int = frames) -> None:
+        if phase == "rendering clips" and done == 0:
+            print(f"setup: rendering the {rig.name} clips ({frames} frames per camera)", flush=True)
+
+    warm_clips(rig, frames, config.parent, said)
+EOF

@@ -27,6 +27,7 @@ from rig.backends.base import CameraHealth, DeviceInfo, FactoryCalibration, Fram
 from rig.config import CameraConfig, RigConfig, SimCameraConfig
 from rig.errors import DeviceError
 from rig.packets import FramePacket
+from rig.sim.body import anny_model
 from rig.sim.device import SimDevice
 from rig.sim.replay import Clip, RealtimeReplay
 from rig.sim.rigsim import SimRig, device_config
@@ -36,6 +37,17 @@ from rig.sim.world import SimCameraHead
 log = logging.getLogger(__name__)
 
 DEFAULT_CLIP_FRAMES = 8
+#: test and rehearsal knob: seconds added to every clip frame rendered, as on a loaded machine (a first start
+#: that takes minutes, in seconds of CPU)
+RENDER_DELAY_ENV = "RIGCAP_SIM_RENDER_DELAY_S"
+
+#: what a camera is preparing: ``(phase, done, total)``, e.g. ("rendering clip", 5, 8); counts are None for a
+#: phase without steps ("building the body model")
+Progress = Callable[[str, int | None, int | None], None]
+
+
+def _no_progress(phase: str, done: int | None = None, total: int | None = None) -> None:
+    pass
 
 
 def clip_cache_dir() -> Path:
@@ -57,16 +69,30 @@ def _clip_key(rig: RigConfig, camera_id: str, n_frames: int, fps: float) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
 
 
+def clip_path(rig: RigConfig, camera_id: str, n_frames: int, fps: float) -> Path:
+    """Where the camera's clip is cached; named by content only, so cameras that see the same thing (a
+    benchmark's copies) share one clip."""
+    return clip_cache_dir() / f"clip-{_clip_key(rig, camera_id, n_frames, fps)}.npz"
+
+
 def load_or_render_clip(
-    rig: RigConfig, make_sim: Callable[[], SimRig], camera_id: str, n_frames: int, fps: float
+    rig: RigConfig,
+    make_sim: Callable[[], SimRig],
+    camera_id: str,
+    n_frames: int,
+    fps: float,
+    progress: Progress = _no_progress,
 ) -> Clip:
     """The camera's clip from the on-disk cache, or rendered (and cached atomically) if absent.
 
     ``make_sim`` builds the world only when a clip must be rendered (loading the body model costs seconds).
+    ``progress`` hears each phase and every rendered frame ("rendering clip", done, total). The clip is cached
+    the moment its last frame is rendered, before anything else happens, so a worker that dies later (or is
+    killed) never renders it again.
     """
-    # named by content only: cameras that see the same thing (a benchmark's copies) share one clip
-    path = clip_cache_dir() / f"clip-{_clip_key(rig, camera_id, n_frames, fps)}.npz"
+    path = clip_path(rig, camera_id, n_frames, fps)
     if path.is_file():
+        progress("loading clip", None, None)
         try:
             with np.load(path, allow_pickle=False) as data:
                 order = [int(i) for i in data["order"]]
@@ -78,9 +104,50 @@ def load_or_render_clip(
             return Clip(0.0, fps, tuple(jpegs[i] for i in order), tuple(depths[i] for i in order))
         except (OSError, KeyError, ValueError) as e:
             log.warning("clip cache %s unreadable (%s): rendering again", path, e)
+    sim = make_sim()
+    delay_s = float(os.environ.get(RENDER_DELAY_ENV) or 0.0)
+
+    def rendered(done: int, total: int) -> None:
+        if done > 0 and delay_s > 0:
+            time.sleep(delay_s)
+        progress("rendering clip", done, total)
+
     t0 = time.monotonic()
-    clip = make_sim().render_clips(n_frames, fps=fps, camera_ids=[camera_id])[camera_id]
+    clip = sim.render_clips(n_frames, fps=fps, camera_ids=[camera_id], progress=rendered)[camera_id]
     log.info("rendered %d-frame clip for %s in %.1f s", len(clip), camera_id, time.monotonic() - t0)
+    progress("caching clip", None, None)
+    _save_clip(path, clip)
+    return clip
+
+
+def warm_clips(
+    rig: RigConfig,
+    n_frames: int = DEFAULT_CLIP_FRAMES,
+    base_dir: Path | None = None,
+    progress: Progress = _no_progress,
+) -> list[str]:
+    """Renders and caches the clip of every simulated camera of ``rig`` not cached yet, as its daemon's
+    workers would on a first start (``scripts/setup.sh`` does it once), but building the world once and
+    posing each instant once for all cameras. Returns the cameras rendered: none (and no world built) when
+    every clip is cached already."""
+    backend = SimBackend(rig, clip_frames=n_frames, base_dir=base_dir, progress=progress)
+    by_rate: dict[float, list[str]] = {}
+    for spec in rig.cameras:
+        if isinstance(spec, SimCameraConfig):
+            rate = backend.open(spec).rate_hz
+            if not clip_path(rig, spec.id, n_frames, rate).is_file():
+                by_rate.setdefault(rate, []).append(spec.id)
+    for rate, ids in by_rate.items():
+        clips = backend.sim.render_clips(
+            n_frames, fps=rate, camera_ids=ids, progress=lambda d, t: progress("rendering clips", d, t)
+        )
+        for cam_id in ids:
+            _save_clip(clip_path(rig, cam_id, n_frames, rate), clips[cam_id])
+    return [c for ids in by_rate.values() for c in ids]
+
+
+def _save_clip(path: Path, clip: Clip) -> None:
+    """Writes a clip atomically (temp file, fsync, rename): a reader sees the whole clip or none."""
     path.parent.mkdir(parents=True, exist_ok=True)
     # repeated frames (a time-lapse clip's holds) are the same objects: store each once, plus the order
     unique: dict[int, int] = {}
@@ -90,10 +157,15 @@ def load_or_render_clip(
         arrays.setdefault(f"jpeg{order[i]}", np.frombuffer(j, dtype=np.uint8))
         arrays.setdefault(f"depth{order[i]}", d)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    with os.fdopen(fd, "wb") as fh:
-        np.savez(fh, **arrays)  # type: ignore[arg-type]
-    os.replace(tmp, path)
-    return clip
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)  # type: ignore[arg-type]
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 class SimCamera:
@@ -122,7 +194,12 @@ class SimCamera:
 
     def configure(self) -> None:
         self._clip = load_or_render_clip(
-            self._rig, lambda: self._backend.sim, self.camera_id, self._clip_frames, self.rate_hz
+            self._rig,
+            lambda: self._backend.sim,
+            self.camera_id,
+            self._clip_frames,
+            self.rate_hz,
+            self._backend.progress,
         )
 
     def start(self, sink: FrameSink) -> None:
@@ -203,10 +280,13 @@ class SimBackend:
         clip_frames: int = DEFAULT_CLIP_FRAMES,
         base_dir: Path | None = None,
         trigger: tuple[float, float] | None = None,
+        progress: Progress = _no_progress,
     ) -> None:
         self.rig = rig
         #: the trigger box's pulse train (rig time of pulse 0, period), when the daemon runs the emulator
         self.trigger = trigger
+        #: hears what a camera is preparing (building the body model and the world, rendering its clip)
+        self.progress = progress
         self.epoch = time.monotonic() if epoch_monotonic is None else epoch_monotonic
         self.clip_frames = clip_frames
         self._sim: SimRig | None = None
@@ -215,6 +295,10 @@ class SimBackend:
     @property
     def sim(self) -> SimRig:
         if self._sim is None:
+            if any(s.kind == "anny" for s in self.rig.sim.subjects):
+                # the slow part of a first start (minutes while anny builds its cache): a phase of its own
+                anny_model(lambda phase: self.progress(phase, None, None))
+            self.progress("building the simulated world", None, None)
             self._sim = SimRig.from_config(self.rig, self._base_dir)
         return self._sim
 

@@ -36,8 +36,12 @@ PREVIEW_MIN_INTERVAL_S = 0.2  # at most 5 previews per second per camera, whatev
 class FaultRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["disconnect", "stall", "crash", "hang", "kill"] = Field(description="fault to inject")
-    duration_s: float = Field(1.0, gt=0, le=600, description="how long a disconnect or stall lasts")
+    kind: Literal["disconnect", "stall", "crash", "hang", "block", "kill", "disk_full", "io_error"] = Field(
+        description="fault to inject (hang: the worker process freezes; block: its main loop is stuck in a call "
+        "for duration_s while the process lives; disk_full / io_error: the camera's next write of the take being "
+        "recorded fails with ENOSPC / EIO)"
+    )
+    duration_s: float = Field(1.0, gt=0, le=600, description="how long a disconnect, stall or block lasts")
 
 
 class RecordRequest(BaseModel):

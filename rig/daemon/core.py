@@ -15,7 +15,15 @@ from rig.daemon.events import EventBus
 from rig.daemon.state import RigState, StateMachine
 from rig.daemon.supervisor import Supervisor
 from rig.daemon.sync import SyncPipeline
-from rig.daemon.takes import TakeSession, continue_take, finish, route_assignments, route_set_keys, start_take
+from rig.daemon.takes import (
+    TakeCommitError,
+    TakeSession,
+    continue_take,
+    finish,
+    route_assignments,
+    route_set_keys,
+    start_take,
+)
 from rig.errors import DeviceError, RigError
 
 log = logging.getLogger(__name__)
@@ -162,7 +170,8 @@ class Daemon:
 
     def _finish_take(self, reason: str, stop_rig_s: float | None = None) -> None:
         """Ends the take (command lock held) at ``stop_rig_s`` (default: now). The rig goes back to
-        streaming. Trigger indices keep flowing to the recorders until they are done."""
+        streaming. Trigger indices keep flowing to the recorders until they are done. A commit that fails is an
+        alarm (``record_commit_failed``) saying what to do, and ``last_take`` says so."""
         take = self.take
         if take is None:
             return
@@ -179,12 +188,30 @@ class Daemon:
                 reason=reason,
                 pulses=self.sync.pulse_train() if self.sync is not None and take.hardware_sync else None,
             )
+            window = manifest.sync_stats["window_rig_s"]
             self.last_take = {
                 "take": manifest.take_id,
                 "path": str(take.take_dir),
+                "status": manifest.status,
                 "reason": reason,
                 "frames": manifest.frame_counts,
                 "drops": manifest.drops.count,
+                "duration_s": round(window[1] - window[0], 3),
+                "sync_sets": {
+                    k: manifest.sync_stats[k] for k in ("expected_sets", "complete_sets", "incomplete_sets")
+                },
+                "errors": dict(take.errors),
+            }
+        except TakeCommitError as e:
+            log.error("%s", e)
+            self.events.publish("alarm", alarm="record_commit_failed", take=take.take_id, message=str(e))
+            self.last_take = {
+                "take": take.take_id,
+                "path": str(take.take_dir),
+                "status": "commit_failed",
+                "reason": reason,
+                "error": str(e),
+                "errors": dict(take.errors),
             }
         finally:
             self.take = None
@@ -233,8 +260,23 @@ class Daemon:
                 threading.Thread(
                     target=self._finish_if_current, args=(take, "disk free-space guard"), daemon=True
                 ).start()
-        elif kind == "record_error":
-            self.events.publish("alarm", alarm="record_error", camera=camera_id, message=str(payload))
+        elif kind == "record_error":  # a write error (ENOSPC, EIO): the take ends at once
+            message = str(payload["message"] if isinstance(payload, dict) else payload)
+            self.events.publish(
+                "alarm",
+                alarm="record_error",
+                camera=camera_id,
+                message=f"{camera_id} could not write take "
+                f"{take.take_id if take is not None else '?'}: {message}; the take ends now",
+            )
+            if take is not None:
+                take.errors[camera_id] = message
+                threading.Thread(
+                    target=self._finish_if_current,
+                    args=(take, f"write error on {camera_id}: {message}"),
+                    name="take-write-error",
+                    daemon=True,
+                ).start()
 
     def _finish_if_current(self, take: TakeSession, reason: str, stop_rig_s: float | None = None) -> None:
         """Ends ``take`` unless an operator ended it first (the timer and the disk guard run on their threads)."""
@@ -316,6 +358,16 @@ class Daemon:
         """Policy fallback_software: cameras free-run, frames are matched by timestamp; an alarm says so."""
         if self.sync is not None:
             self.sync.switch_to_software()
+        take = self.take
+        if take is not None and take.hardware_sync:
+            # a new epoch of the take (under the sync pipeline's lock, as the switch): its frames from now on are
+            # keyed by their sync sets, and the cameras record on through their pipelines' reopening
+            take.hardware_sync = False
+            now = self.rig_time()
+            epoch = {"mode": "software", "from_rig_s": round(now, 6), "reason": "trigger box lost"}
+            take.epochs.append(epoch)
+            self.events.publish("record_epoch", take=take.take_id, mode="software", rig_s=round(now, 3),
+                                reason="trigger box lost")  # fmt: skip
         sup = self.supervisor
         if sup is not None:
             # workers restarted from now on start free running too
@@ -424,7 +476,7 @@ class Daemon:
                 for c in self.rig.cameras
             },
             "trigger_box": self._box_status(),
-            "recording": None if self.take is None else self.take.info(self.rig_time()),
+            "recording": None if self.take is None else self.take.info(self.rig_time(), self.supervisor),
             "last_take": self.last_take,
             "takes_dir": str(self.takes_dir()),
             "sync": self.sync.snapshot() if self.sync is not None and self.supervisor is not None else None,

@@ -2,15 +2,23 @@
 
 The device's thread hands each frame to :meth:`CameraRecorder.offer`, which never blocks: when the queue is
 full (the disk cannot keep up) the frame is dropped, counted and reported, never silently lost. The writer
-thread holds a frame until the daemon's sync pipeline has given it its trigger index (hardware sync), at most
-``assign_wait_s``, then writes it through :class:`capture.writer.CameraWriter`, which fsyncs every 0.5 s. A
-free-space guard stops writing before the disk is full and tells the daemon, which ends the take cleanly.
+thread holds a frame until the daemon's sync pipeline has given it its trigger index (hardware sync) or sync-set
+key (software sync): ``assign_wait_s``, and longer while the queue has room (a loaded daemon answers late), at
+most ``ASSIGN_WAIT_MAX_S``; then it writes it through :class:`capture.writer.CameraWriter`, which fsyncs every
+0.5 s. A free-space guard stops writing before the disk is full and tells the daemon, which ends the take
+cleanly; a write error (ENOSPC, EIO) stops this camera's recording at once, leaves its file cut back to its last
+fsync (readable, nothing renamed) and tells the daemon, which ends the take.
+
+Every frame of the take's window that is not written is counted in a drop gap with its reason, at the window's
+edges too (frames not delivered before the first frame written, or before the take closed): frames written plus
+frames in gaps make the window's frames.
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+import math
 import shutil
 import threading
 import time
@@ -30,8 +38,12 @@ from rig.packets import FramePacket
 
 log = logging.getLogger(__name__)
 
-QUEUE_S = 2.0  # frames of queue per camera, in seconds of video
-ASSIGN_WAIT_S = 1.0  # longest a frame waits for its trigger index / set key before it is written without one
+QUEUE_S = 4.0  # frames of queue per camera, in seconds of video
+ASSIGN_WAIT_S = 1.0  # a frame waits this long for its trigger index / set key before it may go without one,
+ASSIGN_WAIT_MAX_S = 3.5  # and on up to this long while its queue is less than ASSIGN_QUEUE_FILL full
+ASSIGN_QUEUE_FILL = 0.8
+EDGE_SLACK_S = 0.5  # frames this far outside the window (host time) are not even queued
+STOP_DRAIN_S = 8.0  # longest stop() waits for the queue to drain before it closes the file with the rest lost
 DISK_CHECK_S = 0.25
 REPORT_S = 0.5  # drop reports to the daemon are batched this often
 COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
@@ -88,11 +100,14 @@ class CameraRecorder:
         part: int = 0,
         queue_s: float = QUEUE_S,
         assign_wait_s: float = ASSIGN_WAIT_S,
+        stop_rig_s: float = float("inf"),
     ) -> None:
         self.stream = stream
         self.fps = fps
         self.min_free_bytes = min_free_bytes
         self.assign_wait_s = assign_wait_s
+        self.assign_wait_max_s = max(assign_wait_s, ASSIGN_WAIT_MAX_S)
+        self.part = part  # 0: from the take's start; k >= 1: a restarted worker's continuation
         self._send = send
         self.capacity = max(4, round(queue_s * fps))
         self.writer = CameraWriter.open(take_dir, stream, COMPRESSION[compression], part=part)
@@ -102,9 +117,10 @@ class CameraRecorder:
         self._cond = threading.Condition()
         self._stopping = False
         self._accepting = True
-        # the take's window on the rig clock (every camera gets the same one: identical sync sets at the edges)
+        # the take's window on the rig clock (every camera gets the same one: identical sync sets at the edges);
+        # a take with a duration gives its stop at the start: nothing past it is written, whatever happens
         self.start_rig_s = start_rig_s
-        self.stop_rig_s = float("inf")
+        self.stop_rig_s = stop_rig_s
         self._stop_deadline = float("inf")  # time.monotonic() by which stop() finishes even without frames
         self._newest_offered_s = float("-inf")  # host (rig) time of the newest frame offered
         self._disk_low = False
@@ -115,7 +131,10 @@ class CameraRecorder:
         self._last_report = time.monotonic()
         self._last_disk_check = 0.0
         self._last_written: tuple[int, float] | None = None  # (session, rig ts) of the last frame written
-        self.error: str | None = None
+        self.error: str | None = None  # the write error that ended this camera's recording
+        self.error_errno: int | None = None
+        # (first session, why) of each reopened pipeline (a sync-mode change): its gap says so
+        self._epochs: list[tuple[int, str]] = []
         self._close_lock = threading.Lock()
         self._overflow_keys: set[tuple[int, int]] = set()  # dropped for lack of room, not by the device
         self._thread = threading.Thread(target=self._run, name=f"recorder-{stream.camera_id}", daemon=True)
@@ -130,6 +149,9 @@ class CameraRecorder:
                     self.guard_drops += 1
                 return
             self._newest_offered_s = max(self._newest_offered_s, packet.host_ts_s)
+            t = packet.host_ts_s
+            if t < self.start_rig_s - EDGE_SLACK_S or t > self.stop_rig_s + EDGE_SLACK_S:
+                return  # outside the take's window (a camera running late at the start): never part of it
             if len(self._queue) >= self.capacity:
                 self.overflow_drops += 1
                 self._note_drop("writer queue full (disk too slow)")
@@ -149,28 +171,71 @@ class CameraRecorder:
                 self._assigned[(session, sequence)] = (index, t_rig)
             self._cond.notify()
 
-    def stop(self, stop_rig_s: float | None = None, timeout_s: float = 10.0) -> CameraSummary:
+    def new_epoch(self, first_session: int, reason: str) -> None:
+        """The camera's pipeline was reopened (a change of sync mode): its frames from ``first_session`` on are a
+        new epoch; the time between the epochs is a gap with ``reason``, not a reconnect."""
+        with self._cond:
+            self._epochs.append((first_session, reason))
+
+    def inject_write_error(self, err: int) -> None:
+        """Test and rehearsal fault (``disk_full``, ``io_error``): the file's next write fails with ``err``."""
+        self.writer.file.fail_with(err)
+
+    def stop(self, stop_rig_s: float | None = None, timeout_s: float = STOP_DRAIN_S) -> CameraSummary:
         """Ends the take at ``stop_rig_s`` (rig time; frames up to it are still taken and written) or, with
-        None, now: what is queued is written (waiting for trigger indices as usual). Finishes the MCAP."""
+        None, now: what is queued is written (waiting for trigger indices as usual). Finishes the MCAP. After a
+        write error the file is left as its last fsync made it (see :attr:`error`) and its summary returned."""
         with self._cond:
             self._stopping = True
             if stop_rig_s is None:
                 self._accepting = False
             else:
-                self.stop_rig_s = stop_rig_s
-            self._stop_deadline = time.monotonic() + self.assign_wait_s + 1.0
+                self.stop_rig_s = min(self.stop_rig_s, stop_rig_s)
+            # late frames of the window and late trigger indices are waited for as while recording, then 1 s more
+            self._stop_deadline = time.monotonic() + self.assign_wait_max_s + 1.0
             self._cond.notify()
         self._thread.join(timeout_s)
+        left = 0
         if self._thread.is_alive():
             log.error("%s: writer did not drain in %.0f s; closing with frames still queued", self.camera_id,
                       timeout_s)  # fmt: skip
             with self._cond:
-                left = len(self._queue)
+                self._accepting = False
+                left = sum(1 for q in self._queue if q.packet.host_ts_s <= self.stop_rig_s)
                 self._queue.clear()
-            self.writer.record_drop(left, "writer did not drain at stop")
+            self._thread.join(1.0)  # the frame being written
         self._flush_reports(force=True)
         with self._close_lock:
-            return self.writer.close()
+            if self.error is None:
+                self._record_tail(left, stop_rig_s is not None)
+                try:
+                    return self.writer.close()
+                except Exception as e:  # the summary could not be written (the disk filled as it closed)
+                    self._failed(e)
+            return self.writer.abandon()
+
+    def _record_tail(self, undrained: int, windowed: bool) -> None:
+        """The frames of the window after the last one written (late, stalled, dropped at the end, not drained)
+        as gaps: written + gaps = the window's frames."""
+        w = self.writer
+        if not windowed or not math.isfinite(self.stop_rig_s):
+            return
+        if w.last_rig_ts_s is not None:
+            lost = round((self.stop_rig_s - w.last_rig_ts_s) * self.fps - 0.5)
+        elif self.part == 0 and math.isfinite(self.start_rig_s):
+            lost = round((self.stop_rig_s - self.start_rig_s) * self.fps)
+        else:
+            return
+        if lost <= 0:
+            return
+        last = w.last_key
+        overflow = min(lost, sum(1 for k in self._overflow_keys if last is None or k > last))
+        w.record_drop(overflow, "writer queue full (disk too slow)")
+        undrained = min(lost - overflow, undrained)
+        w.record_drop(undrained, "writer did not drain at stop")
+        rest = ("refused after the free-space guard tripped" if self._disk_low
+                else "not delivered before the take closed (camera late or stalled)")  # fmt: skip
+        w.record_drop(lost - overflow - undrained, rest)
 
     @property
     def stopped(self) -> bool:
@@ -197,17 +262,27 @@ class CameraRecorder:
             "error": self.error,
         }
 
+    def _failed(self, e: BaseException) -> None:
+        """A write error: this camera records nothing more, its file is cut back to its last fsync, and the
+        daemon is told (it ends the take). Called with the close lock held."""
+        log.error("%s: recording failed: %s: %s", self.camera_id, type(e).__name__, e)
+        self.error = f"{type(e).__name__}: {e}"
+        self.error_errno = e.errno if isinstance(e, OSError) else None
+        with self._cond:
+            self._accepting = False
+            self._queue.clear()
+        kept = self.writer.abandon()  # cut back to the last fsync: the file is readable where it is
+        self._safe_send(("record_error", {"message": self.error, "errno": self.error_errno,
+                                          "last_rig_ts_s": kept.last_rig_ts_s}))  # fmt: skip
+
     # -- writer thread ----------------------------------------------------------------------------------
     def _run(self) -> None:
         try:
             self._loop()
-        except Exception as e:  # a write error (disk gone, I/O error): stop this camera's recording, loudly
-            log.exception("%s: recording failed", self.camera_id)
-            self.error = f"{type(e).__name__}: {e}"
-            with self._cond:
-                self._accepting = False
-                self._queue.clear()
-            self._safe_send(("record_error", self.error))
+        except Exception as e:  # a write error (disk full or gone, I/O error): stop this camera's recording
+            log.debug("%s: write error", self.camera_id, exc_info=True)
+            with self._close_lock:
+                self._failed(e)
 
     def _loop(self) -> None:
         while True:
@@ -253,12 +328,20 @@ class CameraRecorder:
         key = (head.packet.session, head.packet.sequence)
         got = self._assigned.pop(key, None)
         if got is None:  # its trigger index (hardware sync) or sync-set key (software sync) is on its way
-            waited = time.monotonic() - head.offered
+            now = time.monotonic()
+            waited = now - head.offered
             if waited < self.assign_wait_s:
                 return None
+            room = len(self._queue) < ASSIGN_QUEUE_FILL * self.capacity
+            late = self._stopping and now > self._stop_deadline
+            if room and waited < self.assign_wait_max_s and not late:
+                return None  # a loaded daemon answers late: wait on while the queue has room
             self.unassigned += 1
-            log.info("%s: frame %s written without trigger index after %.2f s (stopping=%s, assigned keys %s)",
-                     self.camera_id, key, waited, self._stopping, sorted(self._assigned)[-3:])  # fmt: skip
+            if self.unassigned == 1:
+                log.warning("%s: frame %s written without trigger index after %.2f s (the daemon's sync "
+                            "pipeline is late; counted as unassigned)", self.camera_id, key, waited)  # fmt: skip
+            else:
+                log.debug("%s: frame %s written without index after %.2f s", self.camera_id, key, waited)
         self._queue.popleft()
         return head, got
 
@@ -266,13 +349,22 @@ class CameraRecorder:
         w = self.writer
         trigger_index = None if trigger is None or trigger[0] < 0 else int(trigger[0])
         rig_ts = trigger[1] if trigger is not None and trigger[0] >= 0 else p.host_ts_s
+        if w.last_key is None and self.part == 0 and math.isfinite(self.start_rig_s):
+            # the take's first frames never came (a camera late at the start): a gap before the first frame
+            w.record_drop(round((rig_ts - self.start_rig_s) * self.fps - 0.5),
+                          "not delivered before the camera's first frame of the take", rig_ts_s=self.start_rig_s)  # fmt: skip
         if w.last_key is not None:
             last_session, last_seq = w.last_key
             if p.session != last_session:
-                # a reconnect: sequences restart; the frames lost are the time gap in frames
+                # a reconnect or a reopened pipeline: sequences restart; the frames lost are the time gap in frames
                 assert self._last_written is not None
                 lost = max(0, round((rig_ts - self._last_written[1]) * self.fps) - 1)
-                w.record_drop(lost, "camera disconnected (reconnected as a new session)")
+                reason = "camera disconnected (reconnected as a new session)"
+                with self._cond:
+                    epoch = next((e for e in self._epochs if last_session < e[0] <= p.session), None)
+                if epoch is not None:
+                    reason = epoch[1]
+                w.record_drop(lost, reason)
             else:  # frames the queue had no room for leave a sequence gap: say why, not "device drop"
                 skipped = sorted(
                     k for k in self._overflow_keys if k[0] == p.session and last_seq < k[1] < p.sequence

@@ -1,8 +1,14 @@
 """Supervises one worker process per camera: start in the backend's order, watch, restart with backoff.
 
 A worker that exits (crash, killed) or stops heartbeating (hang) is killed if needed and restarted after a
-backoff that doubles up to a ceiling and resets once the camera has streamed for a while. Every gap is an
-event. Frame reports from workers feed per-camera statistics and the ``on_frames`` callback (sync assembly).
+backoff that doubles up to a ceiling and resets once the camera has streamed for a while. A worker recording a take
+gets a longer silence limit, and one closing its take (a ``record_stop`` outstanding) a much longer one: under load
+its heartbeats come late, and killing it would lose what it is writing (the daemon itself kills a worker that does
+not answer ``record_stop`` in time). Every gap is an event. Frame reports from workers feed per-camera statistics and the ``on_frames`` callback (sync assembly).
+
+A starting worker says what it prepares (``preparing`` messages from its heartbeat thread: building the body
+model, rendering its clip frame by frame); it is judged by its silence (``startup_silence_s``), never by how long
+the work takes, and ``snapshot()`` shows the progress.
 """
 
 from __future__ import annotations
@@ -24,13 +30,21 @@ from typing import Any, cast
 
 from rig.config import RigConfig
 from rig.daemon.events import EventBus
-from rig.daemon.worker import worker_main
+from rig.daemon.worker import StartupProgress, worker_main
 
 log = logging.getLogger(__name__)
 
 HANG_TIMEOUT_S = 3.0
+RECORDING_HANG_TIMEOUT_S = 6.0  # silence limit while the worker records a take
+CLOSING_HANG_TIMEOUT_S = 30.0  # ... and while it closes it (longer than rig.daemon.takes.STOP_TIMEOUT_S)
 OUTBOX_MAX = 20_000  # messages queued to one worker at most
-STARTUP_TIMEOUT_S = 120.0  # first start of a simulated camera may render its clip
+#: silence limit while a worker starts: it reports its progress (building the world, rendering its clip: minutes
+#: on a first start) every heartbeat, so this bounds the silence, not the work; generous for a loaded machine's
+#: process start and imports, before the worker's first message
+STARTUP_SILENCE_S = 30.0
+#: a streaming worker whose main loop (it takes the daemon's commands) has not come round this long is hung, though
+#: its heartbeat thread beats: generous, as reopening a camera on a loaded machine takes seconds
+LOOP_STALL_S = 20.0
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 10.0
 BACKOFF_RESET_AFTER_S = 30.0
@@ -59,12 +73,16 @@ class WorkerState:
     preview_event: threading.Event = field(default_factory=threading.Event)
     gap_started: float | None = None
     stream: dict[str, Any] | None = None  # the camera's CameraStream (manifest entry), from its ready message
+    preparing: StartupProgress | None = None  # what a starting worker said it is doing, until it is ready
+    preparing_since: float = 0.0  # when that phase began (or the worker was spawned)
     reply: tuple[Any, ...] | None = None  # answer to the last request (record start/stop)
     reply_event: threading.Event = field(default_factory=threading.Event)
     #: messages to the worker, sent by its own thread: no caller ever blocks on a full pipe (which deadlocks
     #: when the worker is itself blocked sending to a daemon thread that is blocked sending to it)
     outbox: queue.Queue[tuple[Any, ...] | None] | None = None
     outbox_dropped: int = 0
+    awaiting: str | None = None  # the request whose reply is outstanding (record_start, record_stop)
+    recording: bool = False  # its recorder runs (between record_started and record_closed)
 
     def fps(self, now: float) -> float:
         recent = [t for t in self.arrivals if now - t <= 2.0]
@@ -72,6 +90,13 @@ class WorkerState:
             return 0.0
         span = recent[-1] - recent[0]
         return (len(recent) - 1) / span if span > 0 else 0.0
+
+
+def _take_silence_limit_s(w: WorkerState) -> float:
+    """How long a streaming worker may stay silent: longer while it records a take, and while it closes one."""
+    if w.awaiting == "record_stop":
+        return CLOSING_HANG_TIMEOUT_S
+    return RECORDING_HANG_TIMEOUT_S if w.recording else HANG_TIMEOUT_S
 
 
 def _drain_outbox(conn: Connection, outbox: queue.Queue[tuple[Any, ...] | None]) -> None:
@@ -101,8 +126,14 @@ class Supervisor:
         on_record: Callable[[str, str, Any], None] | None = None,
         on_ready: Callable[[str], None] | None = None,
         on_detection: Callable[[str, int, dict[str, Any]], None] | None = None,
+        startup_silence_s: float = STARTUP_SILENCE_S,
+        loop_stall_s: float = LOOP_STALL_S,
     ) -> None:
         self.rig = rig
+        self.loop_stall_s = (
+            loop_stall_s  # a streaming worker whose main loop does not come round this long is hung
+        )
+        self.startup_silence_s = startup_silence_s  # a starting worker that says nothing this long is hung
         self.events = events
         self.epoch = epoch
         self.log_dir = log_dir
@@ -179,7 +210,9 @@ class Supervisor:
         w.started_at = time.monotonic()
         w.ready_at = None
         w.last_heartbeat = time.monotonic()
+        w.preparing, w.preparing_since = None, w.last_heartbeat
         w.restart_at = None
+        w.awaiting, w.recording = None, False
         self.events.publish("camera_starting", camera=w.camera_id, pid=proc.pid)
 
     def _close(self, w: WorkerState) -> None:
@@ -215,10 +248,18 @@ class Supervisor:
     def _handle(self, w: WorkerState, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
         now = time.monotonic()
-        if kind in ("ready", "heartbeat"):  # only the worker's main loop proves it is alive
+        if kind in ("ready", "heartbeat", "preparing"):  # the worker's heartbeat thread: it is alive
             w.last_heartbeat = now
-        if kind == "ready":
+        if kind == "preparing":
+            progress: StartupProgress = msg[1]
+            if w.ready_at is None:  # (a beat sent just before "ready" may arrive after it)
+                if w.preparing is None or progress.phase != w.preparing.phase:
+                    w.preparing_since = now
+                    self.events.publish("camera_preparing", camera=w.camera_id, phase=progress.phase)
+                w.preparing = progress
+        elif kind == "ready":
             w.ready_at = now
+            w.preparing = None
             w.stream = msg[1].get("stream")
             w.status = "streaming"
             gap = None if w.gap_started is None else round(now - w.gap_started, 3)
@@ -256,8 +297,10 @@ class Supervisor:
         elif kind == "fault_ok":
             self.events.publish("fault_injected", camera=w.camera_id, fault=msg[1])
         elif kind in ("record_started", "record_failed", "record_closed"):
+            w.recording = kind == "record_started"
             w.reply = msg
             w.reply_event.set()
+            w.awaiting = None  # after the event: request_all reads None as "died" only when no reply is set
         elif kind == "detection" and self.on_detection is not None:
             try:
                 self.on_detection(w.camera_id, int(msg[1]), msg[2])
@@ -268,6 +311,15 @@ class Supervisor:
                 self.on_record(w.camera_id, kind, msg[1])
             except Exception:
                 log.exception("recording callback failed on %s %s", w.camera_id, kind)
+
+    def _loop_stuck_s(self, w: WorkerState, now: float) -> float | None:
+        """How long a streaming worker's main loop has not come round, when that is over ``loop_stall_s`` (its
+        heartbeat thread beats on: the process lives, but it takes no command)."""
+        age = w.health.get("loop_age_s") if w.ready_at is not None else None
+        if not isinstance(age, (int, float)):
+            return None
+        age = float(age) + max(0.0, now - w.last_heartbeat)
+        return age if age > self.loop_stall_s else None
 
     def _check(self, now: float) -> None:
         with self._lock:
@@ -282,8 +334,12 @@ class Supervisor:
                         self._spawn(w)
                     continue
                 dead = w.process.exitcode is not None
-                limit = HANG_TIMEOUT_S if w.ready_at is not None else STARTUP_TIMEOUT_S
+                limit = HANG_TIMEOUT_S if w.ready_at is not None else self.startup_silence_s
+                if w.ready_at is not None:
+                    limit = max(limit, _take_silence_limit_s(w))
                 hung = not dead and now - w.last_heartbeat > limit
+                stuck = self._loop_stuck_s(w, now) if not (dead or hung) else None
+                hung = hung or stuck is not None
                 if not (dead or hung):
                     if w.ready_at is not None and now - w.ready_at > BACKOFF_RESET_AFTER_S:
                         w.backoff_s = BACKOFF_FIRST_S
@@ -292,6 +348,10 @@ class Supervisor:
                     w.process.kill()
                     w.process.join(2.0)
                     reason = f"no heartbeat for {now - w.last_heartbeat:.1f} s"
+                    if stuck is not None:
+                        reason = f"its main loop has not come round for {stuck:.1f} s (stuck in a call?)"
+                    if w.ready_at is None:
+                        reason += f" while {self._preparing(w, now)['message']}"
                     self.events.publish("camera_hung", camera=w.camera_id, message=reason)
                 else:
                     reason = f"worker exited with code {w.process.exitcode}"
@@ -299,6 +359,7 @@ class Supervisor:
                                         exitcode=w.process.exitcode)  # fmt: skip
                 w.last_error = w.last_error if w.ready_at is None and w.last_error else reason
                 self._close(w)
+                w.awaiting, w.recording = None, False  # a request to it will never be answered
                 w.status = "restarting"
                 w.gap_started = w.gap_started or now
                 w.restart_at = now + w.backoff_s
@@ -323,19 +384,32 @@ class Supervisor:
     def request_all(
         self, messages: dict[str, tuple[Any, ...]], timeout_s: float
     ) -> dict[str, tuple[Any, ...] | None]:
-        """Sends each camera its message at once, then waits for every reply (None: not streaming, or no
-        answer in ``timeout_s``)."""
+        """Sends each camera its message at once, then waits for every reply (None: not streaming, no answer
+        in ``timeout_s``, or its worker died meanwhile). While a reply is outstanding the worker's ``awaiting``
+        names the request."""
         sent: dict[str, bool] = {}
         for cid, msg in messages.items():
             w = self.workers[cid]
             w.reply_event.clear()
             w.reply = None
+            with self._lock:
+                w.awaiting = str(msg[0])
             sent[cid] = self.send(cid, msg)
+            if not sent[cid]:
+                w.awaiting = None
         deadline = time.monotonic() + timeout_s
         out: dict[str, tuple[Any, ...] | None] = {}
         for cid in messages:
             w = self.workers[cid]
-            ok = sent[cid] and w.reply_event.wait(max(0.0, deadline - time.monotonic()))
+            ok = False
+            while sent[cid] and not ok and time.monotonic() < deadline:
+                ok = w.reply_event.wait(min(0.1, max(0.0, deadline - time.monotonic())))
+                if not ok and w.awaiting is None:  # the worker died: no answer will come
+                    ok = w.reply_event.is_set()
+                    break
+            with self._lock:
+                if not ok:
+                    w.awaiting = None
             out[cid] = w.reply if ok else None
         return out
 
@@ -355,6 +429,18 @@ class Supervisor:
         os.kill(w.process.pid, signal.SIGKILL)
         return int(w.process.pid)
 
+    @staticmethod
+    def _preparing(w: WorkerState, now: float) -> dict[str, Any]:
+        """What a starting worker is doing, for the status: phase, counts, seconds in it, and one line."""
+        p = w.preparing or StartupProgress("starting the worker process")
+        return {
+            "phase": p.phase,
+            "done": p.done,
+            "total": p.total,
+            "elapsed_s": round(now - w.preparing_since, 1),
+            "message": p.message(),
+        }
+
     def snapshot(self) -> dict[str, Any]:
         now = time.monotonic()
         with self._lock:
@@ -367,7 +453,9 @@ class Supervisor:
                     "sequence_gaps": w.sequence_gaps,
                     "restarts": w.restarts,
                     "last_error": w.last_error,
+                    "awaiting": w.awaiting,
                     "health": w.health,
+                    "preparing": self._preparing(w, now) if w.status == "starting" else None,
                 }
                 for w in self.workers.values()
             }

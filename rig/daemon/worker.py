@@ -5,31 +5,48 @@ the supervisor go through a bounded queue and a sender thread: the camera's thre
 when the supervisor falls behind, frame reports are dropped and counted, never silently.
 
 Protocol over the pipe (tuples; first item the message kind):
-  worker -> supervisor: ("ready", info), ("frames", [meta, ...]), ("heartbeat", health), ("preview", jpeg|None),
+  worker -> supervisor: ("preparing", StartupProgress) every HEARTBEAT_S until the camera streams, then
+                        ("heartbeat", health) every HEARTBEAT_S (both from the heartbeat thread),
+                        ("ready", info), ("frames", [meta, ...]), ("preview", jpeg|None),
                         ("error", message), ("fault_ok", kind),
                         ("record_started", take_dir) | ("record_failed", message), ("record_closed", summary),
                         ("detection", view, result) (calibration sessions: rig/daemon/detector.py),
                         ("record_drop", {count, reason}), ("record_disk_low", free_bytes), ("record_error", message)
   supervisor -> worker: ("stop",), ("preview",), ("fault", kind, duration_s), ("free_run",),
                         ("record_start", take_dir, fps, min_free_bytes, start_rig_s, compression,
-                         part),
+                         part, stop_rig_s | None),
                         ("record_stop", stop_rig_s),
                         ("assign", [(session, sequence, trigger_index, t_rig_s), ...]),
                         ("detect_target", target_json | None), ("detect", view, session, sequence)
+  (a "fault" of kind disk_full / io_error makes the recorder's next write fail with ENOSPC / EIO)
 
 While a take records, the camera's frames go to a :class:`rig.daemon.recorder.CameraRecorder` in this process
 (they never cross the pipe); only their timestamps go to the daemon, which sends trigger indices back.
+
+Heartbeats come from a thread of their own, started before the camera is opened: preparing a camera (building
+the simulated world, rendering its clip: minutes on a first start) is progress, reported as it goes, and no
+amount of work in the main loop delays a beat. A frozen process (SIGSTOP, the "hang" fault) or a camera whose
+health query blocks sends nothing, and the supervisor kills it. Each heartbeat says how long ago the main loop
+(which takes the daemon's commands) last came round (``loop_age_s``): a loop stuck in a call while the process
+lives (the "block" fault) is a hang too.
+
+Sessions: the worker numbers its camera's pipeline sessions on from the last one it saw whenever it reopens the
+camera (``free_run``, when the trigger box is lost): a reopened pipeline restarts its own sessions and sequences
+at 0, and frames must keep increasing (session, sequence) through the sync pipeline and the take's writer.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import errno
 import logging
 import os
 import queue
 import signal
 import threading
 import time
-from dataclasses import asdict
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -45,6 +62,57 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_S = 0.25
 BATCH_S = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class StartupProgress:
+    """What a starting worker is doing: a phase, with counts where it has steps ("rendering clip", 5, 8)."""
+
+    phase: str
+    done: int | None = None
+    total: int | None = None
+
+    def message(self) -> str:
+        return f"{self.phase} {self.done}/{self.total}" if self.total else self.phase
+
+
+class _Heartbeat:
+    """The heartbeat thread's message: the start-up progress until the camera streams, then its health."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._progress = StartupProgress("starting the worker process")
+        self._health: Callable[[], dict[str, Any]] | None = None
+        self.changed = threading.Event()  # new progress: beat now, not at the next period
+
+    def progress(self, phase: str, done: int | None = None, total: int | None = None) -> None:
+        with self._lock:
+            self._progress = StartupProgress(phase, done, total)
+        self.changed.set()
+        log.debug("preparing: %s", self._progress.message())
+
+    def streaming(self, health: Callable[[], dict[str, Any]]) -> None:
+        with self._lock:
+            self._health = health
+
+    def message(self) -> tuple[Any, ...]:
+        with self._lock:
+            health, progress = self._health, self._progress
+        return ("heartbeat", health()) if health is not None else ("preparing", progress)
+
+
+def _beat(heartbeat: _Heartbeat, send: Callable[[tuple[Any, ...]], None], stop: threading.Event) -> None:
+    while not stop.is_set():
+        heartbeat.changed.clear()
+        try:
+            send(heartbeat.message())
+        except (BrokenPipeError, EOFError, OSError):
+            stop.set()  # the supervisor went away: the main loop notices too
+            return
+        except Exception:  # a health query that fails: no more beats, the supervisor restarts the worker
+            log.exception("heartbeat failed")
+            return
+        heartbeat.changed.wait(HEARTBEAT_S)
 
 
 def frame_meta(p: FramePacket) -> dict[str, Any]:
@@ -67,12 +135,16 @@ def open_camera(
     clip_frames: int,
     base_dir: Path | None,
     trigger: tuple[float, float] | None = None,
+    progress: Callable[[str, int | None, int | None], None] | None = None,
 ) -> Any:
     spec = rig.camera(camera_id)
     if spec.kind == "sim":
         from rig.backends.sim import SimBackend
 
-        return SimBackend(rig, epoch, clip_frames, base_dir, trigger=trigger).open(spec)
+        sim = SimBackend(rig, epoch, clip_frames, base_dir, trigger=trigger)
+        if progress is not None:
+            sim.progress = progress
+        return sim.open(spec)
     from rig.backends.registry import backend_class
 
     backend: Any = backend_class(spec.kind)
@@ -102,26 +174,46 @@ def worker_main(
         with send_lock:
             conn.send(msg)
 
+    # first thing: beats while the camera is prepared (a first start renders for minutes), whatever it does
+    stop = threading.Event()
+    heartbeat = _Heartbeat()
+    threading.Thread(target=_beat, args=(heartbeat, send, stop), name="heartbeat", daemon=True).start()
+    dropped = 0
+    recorder: CameraRecorder | None = None
     try:
         rig = RigConfig.model_validate_json(rig_json)
+        heartbeat.progress("opening the camera")
         camera = open_camera(
-            rig, camera_id, epoch, clip_frames, Path(base_dir) if base_dir else None, trigger
+            rig,
+            camera_id,
+            epoch,
+            clip_frames,
+            Path(base_dir) if base_dir else None,
+            trigger,
+            progress=heartbeat.progress,
         )
+        heartbeat.progress("configuring the camera")
         camera.configure()
     except Exception as e:  # reported to the supervisor, which restarts with backoff
         log.exception("camera %s failed to open", camera_id)
+        stop.set()
         send(("error", f"{type(e).__name__}: {e}"))
         return
 
     outbox: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=600)
-    dropped = 0
     latest_jpeg: list[bytes | None] = [None]
-    recorder: CameraRecorder | None = None
+    heartbeat.progress("starting the stream")
     stream = _stream_info(rig, camera_id, camera)
     detector = WorkerDetector(send)
 
+    session_base = 0  # added to the camera's sessions: a reopened pipeline counts its own from 0 again
+    newest_session = -1
+
     def sink(packet: FramePacket) -> None:
-        nonlocal dropped
+        nonlocal dropped, newest_session
+        if session_base:
+            packet = dataclasses.replace(packet, session=packet.session + session_base)
+        newest_session = max(newest_session, packet.session)
         latest_jpeg[0] = packet.colour_jpeg
         detector.offer(packet)
         rec = recorder
@@ -132,11 +224,26 @@ def worker_main(
         except queue.Full:
             dropped += 1
 
-    stop = threading.Event()
+    loop_ran = [time.monotonic()]  # when the main loop last came round (it takes the daemon's commands)
+
+    def health() -> dict[str, Any]:
+        h = asdict(camera.health())
+        h["reports_dropped"] = dropped
+        h["loop_age_s"] = round(time.monotonic() - loop_ran[0], 3)
+        rec = recorder
+        if rec is not None:
+            h["recording"] = rec.stats()
+        return h
 
     def finish_take(rec: CameraRecorder, stop_rig_s: float | None) -> None:
         nonlocal recorder
-        summary = rec.stop(stop_rig_s).to_dict()
+        summary: dict[str, Any] | None = None
+        try:
+            closed = rec.stop(stop_rig_s)
+            # after a write error the file lacks its summary: None tells the daemon to recover it from disk
+            summary = None if rec.error is not None else closed.to_dict()
+        except Exception:  # a bug: the daemon still gets its answer (and recovers the file from disk)
+            log.exception("%s: closing the take failed", camera_id)
         if recorder is rec:
             recorder = None
         send(("record_closed", summary))
@@ -169,9 +276,10 @@ def worker_main(
     )
     camera.start(sink)
     threading.Thread(target=sender, name="sender", daemon=True).start()
-    last_beat = 0.0
+    heartbeat.streaming(health)
     try:
         while not stop.is_set():
+            loop_ran[0] = time.monotonic()
             if conn.poll(HEARTBEAT_S / 2):
                 msg = conn.recv()
                 kind = msg[0]
@@ -179,6 +287,12 @@ def worker_main(
                     break
                 if kind == "preview":
                     send(("preview", latest_jpeg[0]))
+                elif kind == "fault" and msg[1] in WRITE_FAULTS:
+                    if recorder is None:
+                        send(("error", f"fault {msg[1]} needs a take recording: start one first"))
+                    else:
+                        recorder.inject_write_error(WRITE_FAULTS[msg[1]])
+                        send(("fault_ok", msg[1]))
                 elif kind == "fault":
                     _inject(camera, msg[1], float(msg[2]), send)
                 elif kind == "detect_target":
@@ -202,6 +316,7 @@ def worker_main(
                                 start_rig_s=float(msg[4]),
                                 compression=str(msg[5]),
                                 part=int(msg[6]),
+                                stop_rig_s=float("inf") if len(msg) < 8 or msg[7] is None else float(msg[7]),
                             )
                             send(("record_started", msg[1]))
                         except Exception as e:  # e.g. the file exists, the disk is gone
@@ -227,15 +342,12 @@ def worker_main(
                         rig, camera_id, epoch, clip_frames, Path(base_dir) if base_dir else None
                     )
                     camera.configure()
+                    # the new pipeline's sessions follow the old ones: a new epoch, not frames out of order
+                    session_base = newest_session + 1
+                    if recorder is not None:
+                        recorder.new_epoch(session_base, "sync mode changed to software (trigger box lost): "
+                                           "the camera's pipeline restarted free-running")  # fmt: skip
                     camera.start(sink)
-            now = time.monotonic()
-            if now - last_beat >= HEARTBEAT_S:
-                health = asdict(camera.health())
-                health["reports_dropped"] = dropped
-                if recorder is not None:
-                    health["recording"] = recorder.stats()
-                send(("heartbeat", health))
-                last_beat = now
     except (EOFError, BrokenPipeError, OSError):
         log.warning("supervisor went away; %s stops", camera_id)
     finally:
@@ -260,6 +372,9 @@ def _stream_info(rig: RigConfig, camera_id: str, camera: Any) -> CameraStream:
     )
 
 
+WRITE_FAULTS = {"disk_full": errno.ENOSPC, "io_error": errno.EIO}
+
+
 def _inject(camera: Any, kind: str, duration_s: float, send: Any) -> None:
     """Test and rehearsal faults (simulated cameras)."""
     if kind == "crash":
@@ -268,6 +383,12 @@ def _inject(camera: Any, kind: str, duration_s: float, send: Any) -> None:
         # freeze every thread of the process, as a wedged driver call would: the supervisor must notice the
         # missing heartbeats and kill it
         os.kill(os.getpid(), signal.SIGSTOP)
+    if kind == "block":
+        # the main loop is stuck in a call (a wedged driver call) while the process lives and its heartbeat thread
+        # beats: the supervisor must notice that the loop does not come round and restart the worker
+        send(("fault_ok", kind))
+        time.sleep(duration_s)
+        return
     if kind == "disconnect":
         camera.inject_disconnect(duration_s)
     elif kind == "stall":

@@ -22,10 +22,13 @@ cache (``ANNY_CACHE_DIR``) and about a minute without.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import logging
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -126,29 +129,65 @@ _MODEL_LOCK = threading.Lock()
 _FORWARD_LOCK = threading.Lock()
 
 
-def anny_model() -> AnnyModel:
-    """The process-wide anny model, loaded on first use (thread-safe)."""
+def anny_model(progress: Callable[[str], None] | None = None) -> AnnyModel:
+    """The process-wide anny model, loaded on first use (thread-safe).
+
+    ``progress`` hears what a first call does: "building the body model" (anny builds its cache: a minute or
+    more), "loading the body model" (seconds), "waiting for another process to build the body model".
+    """
     global _MODEL
     if _MODEL is not None:
         return _MODEL
     with _MODEL_LOCK:
         if _MODEL is None:
-            _MODEL = _load_model()
+            _MODEL = _load_model(progress or (lambda _phase: None))
     return _MODEL
 
 
-def _load_model() -> AnnyModel:
+@contextlib.contextmanager
+def _cache_lock(cache_dir: Path, exclusive: bool, progress: Callable[[str], None]) -> Iterator[None]:
+    """Serialises building anny's cache across processes (camera workers start together): anny writes its
+    cache file in place, so a process starting meanwhile would read half a file, and N processes building it
+    at once take N times the CPU and memory. Readers of a built cache share the lock."""
+    try:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        fh = (cache_dir / ".rigcap-build.lock").open("a+b")
+    except OSError as e:
+        log.warning("cannot lock the anny cache %s (%s): loading without the lock", cache_dir, e)
+        yield
+        return
+    with fh:
+        mode = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
+        try:
+            fcntl.flock(fh, mode | fcntl.LOCK_NB)
+        except BlockingIOError:
+            progress("waiting for another process to build the body model")
+            fcntl.flock(fh, mode)
+        yield  # the lock goes with the file
+
+
+def _load_model(progress: Callable[[str], None]) -> AnnyModel:
+    progress("loading the body model")  # importing torch and anny alone takes seconds
     try:
         import anny
         import torch
+        from anny.paths import get_anny_cache_path
     except ImportError as e:
         raise BodyModelError(f"the anny body model is not installed: pip install anny ({e})") from e
-    log.info("loading the anny body model (set ANNY_CACHE_DIR to keep its cache between runs)")
+    cache_dir = Path(get_anny_cache_path())
+    built = any(cache_dir.glob("v*/*.safetensors"))
+    log.info("loading the anny body model (cache %s, %s)", cache_dir, "built" if built else "to be built")
     try:
-        # Dense LBS in torch: no warp kernels to compile, and it bulges less than dual quaternions at the shoulder.
-        module = anny.Anny(skinning_method="lbs")
+        with _cache_lock(cache_dir, exclusive=not built, progress=progress):
+            built = any(cache_dir.glob("v*/*.safetensors"))  # again: another process may have built it
+            progress("loading the body model" if built else "building the body model")
+            # Dense LBS in torch: no warp kernels to compile, and it bulges less than dual quaternions at the shoulder.
+            module = anny.Anny(skinning_method="lbs")
     except Exception as e:  # anny raises many kinds while building or downloading its data
-        raise BodyModelError(f"could not build the anny model: {e}; check ANNY_CACHE_DIR is writable") from e
+        raise BodyModelError(
+            f"could not build the anny model: {e}; check that {cache_dir} (ANNY_CACHE_DIR) is writable, or "
+            "delete it to build the model again"
+        ) from e
     module.eval()
     with torch.no_grad():
         triangles = module.get_triangular_faces().cpu().numpy().astype(np.int32)

@@ -144,10 +144,12 @@ class SimRig:
         fps: float | None = None,
         jpeg_quality: int = 90,
         camera_ids: list[str] | None = None,
+        progress: Callable[[int, int], None] | None = None,
     ) -> dict[str, Clip]:
         """Pre-renders every camera's live clip (see ``clip_plan``; the clip loops).
 
         All cameras are rendered instant by instant, so each instant's world is posed and traced once.
+        ``progress(done, total)`` hears 0 before the first instant, then every instant rendered.
         """
         rate = fps or (
             self.config.trigger_box.rate_hz if self.config.trigger_box else self.config.cameras[0].fps
@@ -156,7 +158,9 @@ class SimRig:
         times, order = self.clip_plan(n_frames, rate)
         jpegs: dict[str, list[bytes]] = {c: [] for c in ids}
         depths: dict[str, list[U16]] = {c: [] for c in ids}
-        for t in times:
+        if progress is not None:
+            progress(0, len(times))
+        for done, t in enumerate(times, start=1):
             frames, _ = self.world.render(t, ids)
             for cam_id, f in frames.items():
                 jpegs[cam_id].append(encode_jpeg(f.colour_bgr, jpeg_quality))
@@ -165,6 +169,8 @@ class SimRig:
                 )
                 depth.flags.writeable = False
                 depths[cam_id].append(depth)
+            if progress is not None:
+                progress(done, len(times))
         return {
             c: Clip(0.0, rate, tuple(jpegs[c][i] for i in order), tuple(depths[c][i] for i in order))
             for c in ids

@@ -157,3 +157,23 @@ def test_verify_decodes_its_sample_in_one_pass_or_two(tmp_path: Path, closed: bo
         for f in w._files.values():
             f.fh.close()
             f.closed = True
+
+
+def test_the_daemons_commit_keeps_an_original_only_when_it_was_damaged(tmp_path: Path) -> None:
+    """recover_camera (the daemon's commit of a camera whose worker stopped mid-take) replaces an unfinished file
+    by its clean copy; a file with damage inside is kept in originals/ as well."""
+    from capture.recover import recover_camera
+
+    take_dir = make_take(tmp_path, crash=True)
+    p = take_dir / "cam1.mcap"
+    with p.open("r+b") as fh:  # a torn tail: the chunk the worker was writing when it died
+        fh.truncate(p.stat().st_size - 1000)
+    rec, summary = recover_camera(take_dir, "cam1")
+    assert rec.rewritten and not rec.originals and not (take_dir / "originals").exists()
+    assert summary.count == rec.frames_kept > 0
+    data = bytearray((take_dir / "cam0.mcap").read_bytes())
+    data[len(data) // 3] ^= 0x01  # damage inside: worth keeping for whoever looks at it
+    (take_dir / "cam0.mcap").write_bytes(bytes(data))
+    rec, _ = recover_camera(take_dir, "cam0")
+    assert rec.originals == ("originals/cam0.mcap",)
+    assert (take_dir / "originals" / "cam0.mcap").read_bytes() == bytes(data)

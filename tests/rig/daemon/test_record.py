@@ -178,6 +178,7 @@ def test_worker_killed_mid_take_records_on_after_its_restart(daemon: DaemonProc)
     r = daemon.cli("record", "stop", "--json")
     assert r.returncode == 0, r.stderr
     assert not list(take_dir.glob("cam1.part*"))  # merged into cam1.mcap at commit
+    assert not (take_dir / "originals").exists()  # only unfinished (no damage): its clean copy replaces it
     take = Take.open(take_dir)
     m = take.manifest
     assert m.status == "complete"

@@ -1,5 +1,6 @@
-// Camera tiles: live preview (polled as JPEG while the tile is on screen and the rig streams), status, fps,
-// frames, drops, temperature, restarts, missing sync sets, clock-fit residual (sync), last error.
+// Camera tiles: live preview (polled as JPEG while the tile is on screen and the rig streams), status, what a
+// starting camera prepares (a first start builds the body model and renders clips: minutes), fps, frames, drops,
+// temperature, restarts, missing sync sets, clock-fit residual (sync), last error.
 
 import { h, field, int, num, setText } from "./dom.js";
 
@@ -23,13 +24,21 @@ class PreviewFeed {
     this.url = null;
     this.count = 0;
     this.stopped = false;
+    this.idle = "not streaming";
   }
 
   setLive(live) {
     if (live === this.live) return;
     this.live = live;
-    if (!live) this._show("not streaming", true);
+    if (!live) this._show(this.idle, true);
     this._schedule(0);
+  }
+
+  /** What the tile says while it shows no live image: "not streaming", or what the camera prepares. */
+  setIdle(message) {
+    if (message === this.idle) return;
+    this.idle = message;
+    if (!this.live) this._show(message, true);
   }
 
   setVisible(visible) {
@@ -110,17 +119,21 @@ export class CameraTiles {
       link: field("link", "link"),
     };
     const error = h("div", { class: "tile-error", dataset: { field: "last_error" }, hidden: true });
+    const prepText = h("span", { dataset: { field: "preparing" } });
+    const prepBar = h("progress", { max: "1", dataset: { field: "preparing_progress" }, hidden: true });
+    const preparing = h("div", { class: "tile-preparing", hidden: true }, prepText, prepBar);
     const el = h(
       "article",
       { class: "tile", dataset: { camera: cameraId, previews: "0" } },
       h("header", { class: "tile-head" }, h("h3", {}, cameraId), badge),
+      preparing,
       h("div", { class: "preview" }, img, overlay),
       h("div", { class: "kvs" }, Object.values(f).map((x) => x.row)),
       error,
     );
     const feed = new PreviewFeed(this.api, cameraId, img, overlay, el);
     this.observer.observe(el);
-    return { el, badge, f, error, feed };
+    return { el, badge, f, error, feed, prep: { el: preparing, text: prepText, bar: prepBar } };
   }
 
   update(status) {
@@ -169,7 +182,20 @@ export class CameraTiles {
     const err = cam.last_error || health.last_error;
     tile.error.hidden = !err;
     setText(tile.error, err ? `last error: ${err}` : "");
+    this._preparing(tile, cam.status === "starting" ? cam.preparing : null);
     tile.feed.setLive(LIVE_STATES.has(status.state) && cam.status === "streaming");
+  }
+
+  // a starting camera: its phase ("rendering clip 5/8"), seconds in it, and a bar where the phase has steps
+  _preparing(tile, prep) {
+    const { el, text, bar } = tile.prep;
+    el.hidden = !prep;
+    tile.el.dataset.preparing = prep ? prep.phase : "";
+    setText(text, prep ? `${prep.message} (${Math.round(prep.elapsed_s || 0)} s)` : "");
+    const steps = prep && typeof prep.total === "number" && prep.total > 0;
+    bar.hidden = !steps;
+    if (steps) bar.value = Math.min(1, (prep.done || 0) / prep.total);
+    tile.feed.setIdle(prep ? `starting: ${prep.message}` : "not streaming");
   }
 
   destroy() {
