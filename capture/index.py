@@ -57,6 +57,7 @@ def sync_stats_from_index(index: SyncIndex, cameras: list[str]) -> dict[str, Any
     out: dict[str, Any] = {
         "sync_sets": len(index),
         "complete_sets": sum(1 for s in index.values() if len(s) == n),
+        "incomplete_sets": sum(1 for s in index.values() if len(s) < n),
         "missing_per_camera": {c: sum(1 for s in index.values() if c not in s) for c in cameras},
         "spread_us_p50": None,
         "spread_us_p95": None,

@@ -15,7 +15,6 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capture.manifest import atomic_write
 from rig.backends.base import CameraHealth, DeviceInfo, FactoryCalibration, FrameSink
 from rig.config import CameraConfig, RigConfig, SimCameraConfig
 from rig.errors import DeviceError
@@ -156,16 +156,7 @@ def _save_clip(path: Path, clip: Clip) -> None:
     for i, (j, d) in enumerate(zip(clip.colour_jpeg, clip.depth_mm, strict=True)):
         arrays.setdefault(f"jpeg{order[i]}", np.frombuffer(j, dtype=np.uint8))
         arrays.setdefault(f"depth{order[i]}", d)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)  # type: ignore[arg-type]
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))  # type: ignore[arg-type]
 
 
 class SimCamera:

@@ -24,9 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from capture.errors import TakeFormatError
+from capture.index import SyncIndex, add_entry, sync_stats_from_index
 from capture.manifest import CameraStream, DropGap, TakeManifest, validate_take_id
 from capture.recover import recover_camera
 from capture.writer import CameraSummary, create_take, finish_take
@@ -435,29 +434,13 @@ def take_sync_stats(
     """Sync sets of the take and their spread (max - min of the cameras' rig times), from the index; sets short
     of a camera; frames written without a trigger index (or sync-set key) per camera, which no set holds; and,
     with the window, the sets the window should hold (one per trigger period)."""
-    times: dict[int, list[int]] = {}
+    index: SyncIndex = {}
     for s in summaries:
         for t, e in s.index:
-            times.setdefault(t, []).append(e.log_time_ns)
-    n_cams = len(summaries)
-    spreads = np.array([max(v) - min(v) for v in times.values() if len(v) > 1], dtype=np.float64) / 1e3
-    complete = sum(1 for v in times.values() if len(v) == n_cams)
-    out: dict[str, Any] = {
-        "sync_sets": len(times),
-        "complete_sets": complete,
-        "incomplete_sets": len(times) - complete,
-        "expected_sets": None,
-        "frames_without_trigger_index": {s.camera_id: s.count - len(s.index) for s in summaries},
-        "spread_us_p50": None,
-        "spread_us_p95": None,
-        "spread_us_max": None,
-    }
+            add_entry(index, t, s.camera_id, e)
+    out = sync_stats_from_index(index, [s.camera_id for s in summaries])
+    out["expected_sets"] = None
     if start_rig_s is not None and stop_rig_s is not None and fps:
         out["expected_sets"] = max(0, round((stop_rig_s - start_rig_s) * fps))
-    if spreads.size:
-        out.update(
-            spread_us_p50=round(float(np.percentile(spreads, 50)), 2),
-            spread_us_p95=round(float(np.percentile(spreads, 95)), 2),
-            spread_us_max=round(float(spreads.max()), 2),
-        )
+    out["frames_without_trigger_index"] = {s.camera_id: s.count - len(s.index) for s in summaries}
     return out
