@@ -211,6 +211,7 @@ class Supervisor:
         w.ready_at = None
         w.last_heartbeat = time.monotonic()
         w.preparing, w.preparing_since = None, w.last_heartbeat
+        w.health = {}  # the last worker's health (its loop age above all) is not this one's
         w.restart_at = None
         w.awaiting, w.recording = None, False
         self.events.publish("camera_starting", camera=w.camera_id, pid=proc.pid)

@@ -235,6 +235,8 @@ def test_sigkill_everything_mid_take_then_recover(tmp_path: Path) -> None:
         gaps = [g for g in take.manifest.drops.gaps if g.camera_id == cid]
         assert take.manifest.frame_counts[cid] + sum(g.count for g in gaps) == span, (cid, gaps)
         tail = sum(g.count for g in gaps if g.reason == REASON_TAIL)
+        print(f"after SIGKILL of everything {cid}: {take.manifest.frame_counts[cid]} kept + "
+              f"{sum(g.count for g in gaps)} in gaps (tail {tail}) = {span} sync sets")  # fmt: skip
         assert tail <= 0.5 * FPS + 6, (cid, tail)
     assert take.manifest.sync_stats["sync_sets"] == len(triggers)
     assert take.manifest.sync_stats["complete_sets"] == report.complete_sync_sets
