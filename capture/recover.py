@@ -51,8 +51,10 @@ from capture.writer import (
     CameraSummary,
     _calibration_msg,
     _tf_msg,
+    drop_progress,
     open_mcap_writer,
     part_path,
+    read_progress,
     register_camera_channels,
 )
 
@@ -478,12 +480,20 @@ def recover_camera(take_dir: Path, camera_id: str) -> tuple[CameraRecovery, Came
 
 # -- the take -------------------------------------------------------------------------------------------
 def _end_point_gaps(
-    results: dict[str, CameraResult], fps_hint: float | None, t_start: float | None, t_end: float | None
+    results: dict[str, CameraResult],
+    fps_hint: float | None,
+    t_start: float | None,
+    t_end: float | None,
+    newest: dict[str, float | None],
 ) -> list[DropGap]:
     """Each camera's loss at the take's ends: frames missing before its first frame and after its last one,
-    counted in trigger indices when the take has them (exact), else in frame periods."""
+    counted in trigger indices when the take has them (exact), else in frame periods; or, when more, the frames
+    up to the newest one any camera's recorder had taken (``newest``: their progress files), which the crash kept
+    from reaching the disk."""
     firsts = [r.first_trigger for r in results.values() if r.first_trigger is not None]
     lasts = [r.last_trigger for r in results.values() if r.last_trigger is not None]
+    # the latest evidence that the take was running: the newest frame any recorder had taken
+    latest = max((t for t in newest.values() if t is not None), default=None)
     gaps: list[DropGap] = []
     for cid, r in results.items():
         s = r.summary
@@ -508,6 +518,8 @@ def _end_point_gaps(
             tail = 0 if t_end is None else max(0, round((t_end - s.last_rig_ts_s) / period))
         else:
             continue
+        if latest is not None and period:  # the take ran until then: the camera's unflushed tail, or more
+            tail = max(tail, round((latest - s.last_rig_ts_s) / period))
         head, tail = head - r.lead_lost, tail - r.tail_lost  # those are gaps already, with their reason
         if head > 0:
             gaps.append(
@@ -579,7 +591,8 @@ def recover(path: Path | str, *, discard_originals: bool = False) -> RecoverRepo
     t_end = m.stop_rig_ts_s if m.stop_rig_ts_s is not None else max(stops, default=None)
     file_gaps = [g for r in results.values() for g in r.summary.gaps]
     if m.status == "recording":  # after a crash: everything is rebuilt from the files
-        gaps = file_gaps + _end_point_gaps(results, _rate_hz(m), t_start, t_end)
+        newest = {cid: read_progress(take_dir, cid) for cid in ids}
+        gaps = file_gaps + _end_point_gaps(results, _rate_hz(m), t_start, t_end, newest)
         added = sum(g.count for g in gaps)
     else:  # a finished take: its gaps stand (queue overflows, restarts); add what the damage lost
         gaps = list(m.drops.gaps)
@@ -614,6 +627,7 @@ def recover(path: Path | str, *, discard_originals: bool = False) -> RecoverRepo
         }
     )
     write_manifest(take_dir, m)
+    drop_progress(take_dir, ids)
     log.info("take %s recovered: %s", m.take_id, recovery)
     return RecoverReport(
         take_id=m.take_id, cameras={cid: r.recovery for cid, r in results.items()}, gaps_added=added

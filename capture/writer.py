@@ -129,6 +129,54 @@ def register_camera_channels(writer: Writer, camera_id: str) -> dict[str, int]:
     return out
 
 
+def progress_path(take_dir: Path, camera_id: str) -> Path:
+    """``<take>/.<cam>.progress.json``: the newest frame a camera's recorder has taken (see :class:`Progress`)."""
+    return take_dir / f".{validate_take_id(camera_id)}.progress.json"
+
+
+class Progress:
+    """The newest frame (rig time) a camera's recorder has taken for a take, rewritten in place a few times a
+    second while it records. Not fsynced: it outlives a killed process (the kernel has it), not a power cut. After
+    a crash, ``recover()`` counts the frames between the last one on disk and this one as the camera's lost tail;
+    the take's commit deletes it."""
+
+    SIZE = 160  # one fixed-size record at offset 0: a rewrite never leaves old bytes behind
+
+    def __init__(self, take_dir: Path, camera_id: str) -> None:
+        self.path = progress_path(take_dir, camera_id)
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT, 0o644)
+
+    def update(self, newest_rig_s: float, taken: int) -> None:
+        if self._fd is None or not np.isfinite(newest_rig_s):
+            return
+        data = json.dumps({"newest_rig_s": round(newest_rig_s, 6), "taken": taken}).encode()
+        try:
+            os.pwrite(self._fd, data.ljust(self.SIZE), 0)
+        except OSError as e:  # a full disk: the take's own error path speaks for it
+            log.debug("%s: %s", self.path.name, e)
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def read_progress(take_dir: Path, camera_id: str) -> float | None:
+    """The newest rig time a camera's recorder took for the take, or None (no file, or not readable)."""
+    try:
+        value = json.loads(progress_path(take_dir, camera_id).read_bytes())
+        t = float(value["newest_rig_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return t if np.isfinite(t) else None
+
+
+def drop_progress(take_dir: Path, camera_ids: list[str]) -> None:
+    """Deletes the cameras' progress files once the take's manifest counts every frame (a commit)."""
+    for cid in camera_ids:
+        progress_path(take_dir, cid).unlink(missing_ok=True)
+
+
 def part_path(take_dir: Path, camera_id: str, part: int) -> Path:
     """File of one camera's part: ``<cam>.mcap`` for part 0, ``<cam>.part<k>.mcap`` after a worker restart."""
     return take_dir / (f"{camera_id}.mcap" if part == 0 else f"{camera_id}.part{part}.mcap")
@@ -539,6 +587,7 @@ def finish_take(
         }
     )
     write_manifest(take_dir, manifest)
+    drop_progress(take_dir, ids)
     log.info("take %s closed (%s): %s", manifest.take_id, status, manifest.frame_counts)
     return manifest
 

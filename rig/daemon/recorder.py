@@ -32,7 +32,7 @@ from mcap.writer import CompressionType
 from calibration.camera import PinholeRadtan
 from capture.manifest import CameraStream, StreamIntrinsics
 from capture.records import FrameRecord
-from capture.writer import CameraSummary, CameraWriter
+from capture.writer import CameraSummary, CameraWriter, Progress
 from rig.config import CameraConfig
 from rig.packets import FramePacket
 
@@ -45,6 +45,7 @@ ASSIGN_QUEUE_FILL = 0.8
 EDGE_SLACK_S = 0.5  # frames this far outside the window (host time) are not even queued
 STOP_DRAIN_S = 8.0  # longest stop() waits for the queue to drain before it closes the file with the rest lost
 DISK_CHECK_S = 0.25
+PROGRESS_S = 0.1  # the progress file (capture.writer.Progress) is rewritten this often
 REPORT_S = 0.5  # drop reports to the daemon are batched this often
 COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 NOMINAL_HFOV_DEG = 69.0  # OAK colour cameras, when a device gives no calibration
@@ -111,6 +112,10 @@ class CameraRecorder:
         self._send = send
         self.capacity = max(4, round(queue_s * fps))
         self.writer = CameraWriter.open(take_dir, stream, COMPRESSION[compression], part=part)
+        self.progress = Progress(
+            take_dir, stream.camera_id
+        )  # what a crash's recover counts the lost tail from
+        self._progress_at = 0.0
         self.take_dir = take_dir
         self._queue: collections.deque[_Queued] = collections.deque()
         self._assigned: dict[tuple[int, int], tuple[int, float]] = {}
@@ -205,6 +210,7 @@ class CameraRecorder:
                 self._queue.clear()
             self._thread.join(1.0)  # the frame being written
         self._flush_reports(force=True)
+        self.progress.close()
         with self._close_lock:
             if self.error is None:
                 self._record_tail(left, stop_rig_s is not None)
@@ -309,6 +315,18 @@ class CameraRecorder:
                 self.writer.tick()
             self._check_disk()
             self._flush_reports()
+            self._note_progress()
+
+    def _note_progress(self) -> None:
+        """Every PROGRESS_S: the newest frame of the window taken so far (offered, queued or written)."""
+        now = time.monotonic()
+        if now - self._progress_at < PROGRESS_S:
+            return
+        self._progress_at = now
+        with self._cond:
+            newest = min(self._newest_offered_s, self.stop_rig_s)
+        if newest >= self.start_rig_s:
+            self.progress.update(newest, self.writer.count)
 
     def _finished(self) -> bool:
         """Stopping, and nothing more can come (with the lock held)."""

@@ -20,9 +20,9 @@ from capture.index import read_index
 from capture.manifest import CameraStream, StreamIntrinsics
 from capture.reader import Take
 from capture.records import FrameRecord
-from capture.recover import recover
+from capture.recover import REASON_TAIL, recover
 from capture.verify import verify
-from capture.writer import TakeWriter
+from capture.writer import Progress, TakeWriter, progress_path
 
 CASES = cases()
 REPO = Path(__file__).resolve().parents[2]
@@ -177,3 +177,23 @@ def test_the_daemons_commit_keeps_an_original_only_when_it_was_damaged(tmp_path:
     rec, _ = recover_camera(take_dir, "cam0")
     assert rec.originals == ("originals/cam0.mcap",)
     assert (take_dir / "originals" / "cam0.mcap").read_bytes() == bytes(data)
+
+
+def test_a_crash_left_takes_unflushed_tail_is_counted_from_the_recorders_progress(tmp_path: Path) -> None:
+    """Every camera lost the same unflushed tail (killed together): the files alone cannot tell, the recorders'
+    progress files can. The newest frame any recorder took is when the take was still running."""
+    take_dir = make_take(tmp_path, crash=True)
+    last = 10.0 + (FRAMES - 1) / 30.0  # the last frame on disk
+    p = Progress(take_dir, "cam0")
+    p.update(last + 12 / 30.0, FRAMES + 12)  # cam0's recorder had taken 12 more frames
+    p.close()
+    p = Progress(take_dir, "cam1")
+    p.update(last + 5 / 30.0, FRAMES + 5)  # cam1's progress is older: the take ran on (cam0 saw it)
+    p.close()
+    recover(take_dir)
+    m = Take.open(take_dir).manifest
+    tails = {
+        c: sum(g.count for g in m.drops.gaps if g.camera_id == c and g.reason == REASON_TAIL) for c in CAMS
+    }
+    assert tails == {"cam0": 12, "cam1": 12}, m.drops.gaps
+    assert not progress_path(take_dir, "cam0").exists()  # the manifest counts them now

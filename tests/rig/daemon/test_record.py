@@ -228,26 +228,32 @@ def test_sigkill_everything_mid_take_then_recover(tmp_path: Path) -> None:
     assert len(list(take.sync_sets())) >= min(take.manifest.frame_counts.values()) - 1
     report = verify(take_dir)
     assert report.ok, report.problems
-    # every camera's loss (its unflushed tail, uneven end points) is a gap, and at most ~0.5 s of frames
+    # every camera's loss (its unflushed tail, counted from its recorder's progress file; uneven end points) is a
+    # gap of at most ~0.5 s, and what each camera had written before the kill is kept or in a gap
     triggers = sorted(take.index())
-    span = triggers[-1] - triggers[0] + 1
+    accounted = {}
     for cid in ("cam0", "cam1"):
         gaps = [g for g in take.manifest.drops.gaps if g.camera_id == cid]
-        assert take.manifest.frame_counts[cid] + sum(g.count for g in gaps) == span, (cid, gaps)
+        accounted[cid] = take.manifest.frame_counts[cid] + sum(g.count for g in gaps)
         tail = sum(g.count for g in gaps if g.reason == REASON_TAIL)
-        print(f"after SIGKILL of everything {cid}: {take.manifest.frame_counts[cid]} kept + "
-              f"{sum(g.count for g in gaps)} in gaps (tail {tail}) = {span} sync sets")  # fmt: skip
+        print(f"after SIGKILL of everything {cid}: written before the kill {before[cid]}, "
+              f"{take.manifest.frame_counts[cid]} kept + {sum(g.count for g in gaps)} in gaps (tail {tail})")  # fmt: skip
         assert tail <= 0.5 * FPS + 6, (cid, tail)
+        assert accounted[cid] >= before[cid], (cid, accounted[cid], before[cid], gaps)
+    assert abs(accounted["cam0"] - accounted["cam1"]) <= 1, accounted  # both cameras recorded the whole take
+    assert not list(take_dir.glob(".*.progress.json"))  # the recovered manifest counts every frame now
     assert take.manifest.sync_stats["sync_sets"] == len(triggers)
     assert take.manifest.sync_stats["complete_sets"] == report.complete_sync_sets
 
 
 def test_free_space_guard_stops_the_take_cleanly(tmp_path: Path) -> None:
     free = shutil.disk_usage(tmp_path).free
+    room = (
+        200e6  # above the guard: the start needs 50 MB of it; the rest absorbs tests writing beside this one
+    )
 
     def edit(data: dict[str, Any]) -> None:
-        # leave room for ~80 MB of take (the guard needs free > threshold + 50 MB to start)
-        data["storage"] = {"takes_dir": "takes", "min_free_gb": (free - 80e6) / 1e9}
+        data["storage"] = {"takes_dir": "takes", "min_free_gb": (free - room) / 1e9}
 
     with own_daemon(tmp_path, edit) as d:
         assert d.cli("record", "start", "--take", "full").returncode == 0
@@ -257,8 +263,11 @@ def test_free_space_guard_stops_the_take_cleanly(tmp_path: Path) -> None:
         assert stopped[0]["reason"] == "disk free-space guard"
         assert any(e["kind"] == "alarm" and e.get("alarm") == "disk_low" for e in _events(d))
         assert _status(d)["state"] == "streaming"  # the rig keeps streaming; only the take ended
-        assert shutil.disk_usage(tmp_path).free > (free - 80e6) - 40e6  # stopped before eating the margin
     take_dir = d.config.parent / "takes" / "full"
+    written = sum(p.stat().st_size for p in take_dir.rglob("*") if p.is_file())
+    assert written < room + 40e6, (
+        written
+    )  # stopped at the guard (others' writes can only make it stop sooner)
     report = verify(take_dir)
     assert report.ok, report.problems
     m = Take.open(take_dir).manifest
