@@ -43,6 +43,19 @@ def _client(url: str | None, state_dir: Path | None, timeout_s: float = 20.0) ->
     return DaemonClient(url, state_dir, timeout_s=timeout_s)
 
 
+def _target_arg(target: str | None) -> str | dict[str, Any] | None:
+    """``--target``: a file is read here and its definition sent (the daemon opens no file a request names); a
+    name is sent as it is (one of the daemon's configs/targets/)."""
+    if target is None or not Path(target).is_file():
+        return target
+    from rig.configio import read_yaml
+
+    data = read_yaml(Path(target))
+    if not isinstance(data, dict):
+        raise RigError(f"{target} does not hold a target definition (a YAML mapping)")
+    return data
+
+
 def _bar(fraction: float, width: int = 20) -> str:
     n = round(max(0.0, min(1.0, fraction)) * width)
     return "█" * n + "·" * (width - n)
@@ -142,7 +155,7 @@ def register(cal_app: typer.Typer) -> None:
         if attach:
             s = client.get("/api/calibration/session")
         else:
-            body = {"mode": mode, "cameras": camera or None, "target": target, "rate_hz": rate}
+            body = {"mode": mode, "cameras": camera or None, "target": _target_arg(target), "rate_hz": rate}
             s = client.post("/api/calibration/session", body)
         deadline = time.monotonic() + timeout
         try:
@@ -196,7 +209,9 @@ def register(cal_app: typer.Typer) -> None:
     ) -> None:
         """Measure the current calibration with a board in view; exit code 4 when a camera has drifted."""
         client = _client(url, state_dir, timeout_s=60.0)
-        s = client.post("/api/calibration/session", {"mode": "check", "target": target, "rate_hz": rate})
+        s = client.post(
+            "/api/calibration/session", {"mode": "check", "target": _target_arg(target), "rate_hz": rate}
+        )
         deadline = time.monotonic() + timeout
         while s["state"] == "collecting":
             if time.monotonic() > deadline:

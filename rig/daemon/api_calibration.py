@@ -28,10 +28,11 @@ class SessionRequest(BaseModel):
         description="full rig; one camera's intrinsics; extrinsics refresh; check the current calibration",
     )
     cameras: list[str] | None = Field(None, description="cameras to calibrate (default: all)")
-    target: str | None = Field(
+    target: str | dict[str, Any] | None = Field(
         None,
-        description="target name in configs/targets/ or YAML path (default: the rig's simulated board, "
-        "else aprilgrid-6x6)",
+        description="a target name from configs/targets/ (the daemon opens no other file a request names), or the "
+        "target's definition itself (what a target YAML holds, as JSON); default: the rig's simulated board, "
+        "else aprilgrid-6x6",
     )
     rate_hz: float = Field(3.0, gt=0, le=15, description="sync sets examined per second")
 

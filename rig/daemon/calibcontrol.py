@@ -7,6 +7,7 @@ time; a session needs the rig streaming and not recording (a take's frames are f
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -24,21 +25,36 @@ log = logging.getLogger(__name__)
 DEFAULT_TARGET = "aprilgrid-6x6"
 
 
-def resolve_target(name_or_path: str | None, rig: Any) -> Any:
-    """The session's target: a name in configs/targets/, a YAML file, or (None) the rig's first simulated board."""
-    from calibration.target_io import parse_target
-    from rig.config import resolve_target_reference
+TARGET_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 
-    if name_or_path is None:
+
+def resolve_target(target: str | dict[str, Any] | None, rig: Any) -> Any:
+    """A session's target: a name from configs/targets/, a definition sent with the request, or (None) the rig's
+    first simulated board. A request never names a file: whatever it sends, the daemon opens only the targets it
+    ships with (a client with a target file sends its content: ``rig calibrate wizard --target FILE`` does)."""
+    from calibration.errors import CalibrationError
+    from calibration.target_io import parse_target
+    from rig.config import TARGETS_DIR
+    from rig.configio import read_yaml
+
+    if target is None:
         boards = getattr(rig.sim, "boards", [])
         if boards and all(c.kind == "sim" for c in rig.cameras):
             return boards[0].target
-        name_or_path = DEFAULT_TARGET
-    try:
-        data = resolve_target_reference(name_or_path)
-    except ValueError as e:
-        raise RigError(str(e)) from e
-    return parse_target(data, source=str(name_or_path))
+        target = DEFAULT_TARGET
+    if isinstance(target, dict):
+        try:
+            return parse_target(target, source="the request's target")
+        except (CalibrationError, ValueError, TypeError) as e:
+            raise RigError(f"the request's target definition is not a target: {e}") from e
+    known = sorted(p.stem for p in TARGETS_DIR.glob("*.yaml"))
+    name = target.removesuffix(".yaml")
+    if not TARGET_NAME_RE.fullmatch(name) or name not in known:
+        raise RigError(
+            f"unknown target {target[:80]!r}: use one of {', '.join(known)}, or send the target's definition "
+            "(`rig calibrate wizard --target FILE` reads the file and sends it)"
+        )
+    return parse_target(read_yaml(TARGETS_DIR / f"{name}.yaml"), source=name)
 
 
 class CalibrationControl:
@@ -51,7 +67,7 @@ class CalibrationControl:
 
     # -- commands ---------------------------------------------------------------------------------------
     def start(
-        self, mode: Mode, cameras: list[str] | None, target: str | None, rate_hz: float
+        self, mode: Mode, cameras: list[str] | None, target: str | dict[str, Any] | None, rate_hz: float
     ) -> dict[str, Any]:
         d = self.daemon
         with self._lock:

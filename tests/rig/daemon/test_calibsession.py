@@ -19,6 +19,7 @@ from rig.daemon.calibsession import CalibrationSession, _Pending
 from rig.daemon.calibstore import CalibrationStore
 from rig.daemon.events import EventBus
 from tests.conftest import REPO
+from tests.rig.daemon.conftest import DaemonProc, wait_for
 
 TARGET = load_target(REPO / "configs" / "targets" / "aprilgrid-6x6.yaml")
 
@@ -105,3 +106,50 @@ def test_intrinsics_session_then_extrinsics_refresh(tmp_path: Path) -> None:
     )
     assert max(e["rotation_error_deg"] for e in errs.values()) < 0.05
     assert [v["id"] for v in store.listing()] == ["cal-0001", "cal-0002", "cal-0003"]
+
+
+def test_a_session_request_never_names_a_file_the_daemon_opens(daemon: DaemonProc, tmp_path: Path) -> None:
+    """issue 20: a calibration session's target is one of the daemon's own targets or a definition sent with the
+    request; a path (the daemon's token, /etc/passwd, one that does not exist) is refused alike, without a 500
+    and without telling whether the file exists. The CLI reads a target file itself and sends its content."""
+    r = daemon.cli("stream", "start")
+    assert r.returncode == 0, r.stderr
+    secret = daemon.state_dir / "token"
+    asked = [
+        str(secret),
+        "/etc/passwd",
+        "/nonexistent/board.yaml",
+        "../configs/targets/aprilgrid-6x6",
+        "nope",
+    ]
+    with daemon.client() as c:
+        wait_for(
+            lambda: all(v["status"] == "streaming" for v in c.get("/api/status").json()["cameras"].values())
+        )
+        answers = [c.post("/api/calibration/session", json={"mode": "full", "target": t}) for t in asked]
+        for t, a in zip(asked, answers, strict=True):
+            assert a.status_code == 409, (t, a.status_code, a.text)
+            msg = a.json()["error"]
+            assert msg.startswith("unknown target") and "send the target's definition" in msg, msg
+            assert daemon.token not in msg
+        # the same answer whether or not the file exists (the name itself aside)
+        shapes = {a.json()["error"].replace(repr(t[:80]), "NAME") for t, a in zip(asked, answers, strict=True)}
+        assert len(shapes) == 1, shapes
+        ok = c.post("/api/calibration/session", json={"mode": "full", "target": "aprilgrid-6x6"})
+        assert ok.status_code == 200, ok.text
+        c.post("/api/calibration/session/cancel").raise_for_status()
+        bad = c.post(
+            "/api/calibration/session", json={"mode": "full", "target": {"kind": "aprilgrid", "rows": -1}}
+        )
+        assert bad.status_code == 409 and "not a target" in bad.json()["error"], bad.text
+    # a target file given to the CLI travels as its content
+    board = tmp_path / "board.yaml"
+    board.write_text((REPO / "configs" / "targets" / "aprilgrid-6x6.yaml").read_text())
+    r = daemon.cli("calibrate", "wizard", "--target", str(board), "--timeout", "1", "--json", timeout=120)
+    with daemon.client() as c:
+        s = c.get("/api/calibration/session").json()
+    assert s is not None and s.get("target", {}).get("kind") == "aprilgrid", (
+        r.stdout[-500:],
+        r.stderr[-500:],
+        s,
+    )
