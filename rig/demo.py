@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -60,7 +61,10 @@ def run_demo(
     progress("starting the rig daemon")
     cmd = [sys.executable, "-m", "rig.cli", "daemon", "--config", str(config_path), "--state-dir", str(state_dir),
            "--port", "0", "--takes-dir", str(out / "takes")]  # fmt: skip
-    with (out / "daemon.out").open("wb") as log:
+    # the daemon prints its login link, token included, to its output: a file only this user can read
+    fd = os.open(out / "daemon.out", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # an earlier run's file keeps its mode otherwise
+    with os.fdopen(fd, "wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
     try:
         url = wait_for_daemon(proc, state_dir, 60.0)

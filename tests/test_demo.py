@@ -29,6 +29,8 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     assert stream["sync"]["spread_us_p95"] < 1000
     assert cv2.imread(stream["live_preview"]).shape == (800, 1280, 3)
     assert report["stages"]["daemon_exit_code"] == 0
+    daemon_out = out / "daemon.out"  # it holds the login link with the token: for this user's eyes only
+    assert "?token=" in daemon_out.read_text() and daemon_out.stat().st_mode & 0o077 == 0
     rec = report["stages"]["record"]
     assert rec["verified"], rec["problems"]
     assert rec["drops"] == 0 and set(rec["frames"].values()) == {90}  # 3 s at 30 fps, every camera

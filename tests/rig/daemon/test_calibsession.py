@@ -133,7 +133,9 @@ def test_a_session_request_never_names_a_file_the_daemon_opens(daemon: DaemonPro
             assert msg.startswith("unknown target") and "send the target's definition" in msg, msg
             assert daemon.token not in msg
         # the same answer whether or not the file exists (the name itself aside)
-        shapes = {a.json()["error"].replace(repr(t[:80]), "NAME") for t, a in zip(asked, answers, strict=True)}
+        shapes = {
+            a.json()["error"].replace(repr(t[:80]), "NAME") for t, a in zip(asked, answers, strict=True)
+        }
         assert len(shapes) == 1, shapes
         ok = c.post("/api/calibration/session", json={"mode": "full", "target": "aprilgrid-6x6"})
         assert ok.status_code == 200, ok.text
