@@ -48,7 +48,7 @@ def write_index(take_dir: Path, index: SyncIndex, cameras: list[str]) -> None:
 def sync_stats_from_index(index: SyncIndex, cameras: list[str]) -> dict[str, Any]:
     """Sync sets of a take, how many hold every camera, how many each camera misses, and their spread (max -
     min of the cameras' log times, microseconds)."""
-    n = len(cameras)
+    incomplete = sum(1 for s in index.values() if any(c not in s for c in cameras))
     spreads = np.array(
         [max(e.log_time_ns for e in s.values()) - min(e.log_time_ns for e in s.values()) for s in index.values()
          if len(s) > 1],
@@ -56,8 +56,8 @@ def sync_stats_from_index(index: SyncIndex, cameras: list[str]) -> dict[str, Any
     ) / 1e3  # fmt: skip
     out: dict[str, Any] = {
         "sync_sets": len(index),
-        "complete_sets": sum(1 for s in index.values() if len(s) == n),
-        "incomplete_sets": sum(1 for s in index.values() if len(s) < n),
+        "complete_sets": len(index) - incomplete,
+        "incomplete_sets": incomplete,
         "missing_per_camera": {c: sum(1 for s in index.values() if c not in s) for c in cameras},
         "spread_us_p50": None,
         "spread_us_p95": None,

@@ -113,8 +113,6 @@ class Damage:
     start: int  # byte offset where the unreadable bytes begin
     end: int  # byte offset where reading resumed (the file size when nothing after it was readable)
     reason: str
-    start_ns: int | None = None  # log-time span of the lost chunk, when its header could still be read
-    end_ns: int | None = None
 
     @property
     def size(self) -> int:
@@ -131,12 +129,10 @@ class ScanResult:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     messages: list[tuple[Channel, Message]] = field(default_factory=list)
-    good_bytes: int = 0  # bytes up to the end of the last good record before the first damage (or the tail)
     finished: bool = False  # the footer was reached by the scan
     error: str | None = None  # the first damage's reason
     damage: list[Damage] = field(default_factory=list)
     chunks: int = 0  # chunks read and checked
-    profile: str | None = None  # the header's profile (None: no readable header)
     summary_ok: bool | None = None  # None: no summary; False: its CRC or records are wrong
     data_crc_ok: bool | None = None  # None: the writer kept no data-section CRC
     index_problems: list[str] = field(default_factory=list)  # message index records that disagree
@@ -283,8 +279,8 @@ def _looks_like_chunk(mm: Any, pos: int, size: int) -> bool:
     (n,) = struct.unpack_from("<I", mm, c + _CHUNK_HEAD.size)
     if n > 4:
         return False
-    comp = bytes(mm[c + _CHUNK_HEAD.size + 4 : c + _CHUNK_HEAD.size + 4 + n])
-    if comp not in (b"", b"zstd", b"lz4"):
+    comp = bytes(mm[c + _CHUNK_HEAD.size + 4 : c + _CHUNK_HEAD.size + 4 + n]).decode("latin-1")
+    if comp not in _COMPRESSIONS:
         return False
     (records,) = _U64.unpack_from(mm, c + _CHUNK_HEAD.size + 4 + n)
     return bool(_CHUNK_HEAD.size + 4 + n + 8 + records == length)
@@ -377,24 +373,23 @@ def iter_records_tolerant(
 
         bad_from: int | None = None  # start of the damage being skipped
         bad_reason = ""
-        bad_times: tuple[int | None, int | None] = (None, None)
 
         def note_damage(end: int) -> None:
             nonlocal bad_from
             if bad_from is None:
                 return
-            d = Damage(bad_from, end, bad_reason, *bad_times)
+            d = Damage(bad_from, end, bad_reason)
             result.damage.append(d)
             if result.error is None:
                 result.error = bad_reason
             log.debug("%s: bytes %d-%d unreadable: %s", path, d.start, d.end, d.reason)
             bad_from = None
 
-        def damaged(at: int, reason: str, times: tuple[int | None, int | None] = (None, None)) -> int:
+        def damaged(at: int, reason: str) -> int:
             """Starts (or extends) a damaged run at ``at``; returns where the next good chunk may start."""
-            nonlocal bad_from, bad_reason, bad_times
+            nonlocal bad_from, bad_reason
             if bad_from is None:
-                bad_from, bad_reason, bad_times = at, reason, times
+                bad_from, bad_reason = at, reason
             nxt = next((o for o in summary_offsets if o > at), None)
             if nxt is not None:
                 return nxt
@@ -439,13 +434,7 @@ def iter_records_tolerant(
                 try:
                     start_ns, end_ns, records = _parse_chunk(content)
                 except (ValueError, struct.error, UnicodeDecodeError) as e:
-                    times: tuple[int | None, int | None] = (None, None)
-                    try:
-                        t0, t1, _, _ = _CHUNK_HEAD.unpack_from(content, 0)
-                        times = (int(t0), int(t1))
-                    except struct.error:
-                        pass
-                    pos = damaged(pos, f"chunk at byte {pos}: {e}", times)
+                    pos = damaged(pos, f"chunk at byte {pos}: {e}")
                     continue
                 note_damage(pos)
                 result.chunks += 1
@@ -471,13 +460,12 @@ def iter_records_tolerant(
                     # the CRC held, so the writer wrote it this way: keep what parsed, say so
                     result.index_problems.append(f"chunk at byte {pos} holds a malformed record ({e})")
                 last_chunk = (start_ns, end_ns, offsets)
-                result.good_bytes = end if not result.damage else result.good_bytes
                 yield from pending
             else:
                 note_damage(pos)
                 if op == 0x01:
                     try:
-                        result.profile, _ = _string(content, 0)
+                        _string(content, 0)  # the profile
                     except (ValueError, struct.error, UnicodeDecodeError):
                         result.index_problems.append("the header record is unreadable")
                 elif op == 0x03:
@@ -500,8 +488,6 @@ def iter_records_tolerant(
                     if crc != 0:
                         result.data_crc_ok = _crc(mm, 0, pos) == crc
                     saw_data_end = True
-                if not result.damage:
-                    result.good_bytes = end
                 if saw_data_end:
                     pos = end
                     break
@@ -509,8 +495,6 @@ def iter_records_tolerant(
         note_damage(pos if saw_data_end else data_end)
         if saw_data_end and has_footer:
             result.finished = True
-            if not result.damage:
-                result.good_bytes = size
         elif saw_data_end and not has_footer:
             result.damage.append(
                 Damage(pos, size, "the summary or footer is torn (the writer stopped closing)")

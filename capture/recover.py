@@ -49,13 +49,12 @@ from capture.reader import frames_from_messages
 from capture.records import Frame
 from capture.writer import (
     CameraSummary,
-    _calibration_msg,
-    _tf_msg,
     drop_progress,
     open_mcap_writer,
     part_path,
     read_progress,
     register_camera_channels,
+    static_messages,
 )
 
 log = logging.getLogger(__name__)
@@ -98,6 +97,11 @@ class RecoverReport:
         return sum(c.frames_lost for c in self.cameras.values())
 
 
+def _static_topics(camera_id: str) -> set[str]:
+    """The topics a camera's file writes once, before its first frame (calibration, pose)."""
+    return {topic(camera_id, "calibration"), topic(camera_id, "tf")}
+
+
 # -- one file -------------------------------------------------------------------------------------------
 def _complete_messages(
     res: ScanResult, camera_id: str
@@ -105,7 +109,7 @@ def _complete_messages(
     """(static messages, messages of complete frames, messages discarded). A frame is complete when its meta,
     its colour and (if its meta says it has one) its depth were all read; partial frames are discarded."""
     t_colour, t_depth, t_meta = (topic(camera_id, k) for k in ("colour", "depth", "meta"))
-    static_topics = {topic(camera_id, "calibration"), topic(camera_id, "tf")}
+    static_topics = _static_topics(camera_id)
     parts: dict[int, set[str]] = {}
     has_depth: dict[int, bool] = {}
     static: list[tuple[Channel, Message]] = []
@@ -127,17 +131,6 @@ def _complete_messages(
     frames = [(ch, m) for ch, m in res.messages if ch.topic not in static_topics and m.sequence in complete]
     discarded = len(res.messages) - len(static) - len(frames)
     return static, frames, discarded
-
-
-def _static_from_manifest(cam: CameraStream, log_ns: int) -> list[tuple[str, bytes]]:
-    """The calibration (and pose) messages a camera's file starts with, made again from the manifest."""
-    cid = cam.camera_id
-    out = [("calibration", _calibration_msg(cam.colour, f"{cid}/colour", log_ns).SerializeToString())]
-    if cam.depth is not None:
-        out.append(("calibration", _calibration_msg(cam.depth, f"{cid}/depth", log_ns).SerializeToString()))
-    if cam.T_world_cam is not None:
-        out.append(("tf", _tf_msg(cam.T_world_cam, cid, log_ns).SerializeToString()))
-    return out
 
 
 def _write_file(
@@ -165,7 +158,7 @@ def _write_file(
                         for sch, sm in static:
                             w.add_message(ids[kind_of[sch.topic]], sm.log_time, sm.data, sm.publish_time, 0)
                     else:
-                        for kind, data in _static_from_manifest(cam, m.log_time):
+                        for kind, data in static_messages(cam, m.log_time):
                             w.add_message(ids[kind], m.log_time, data, m.publish_time, 0)
                 w.add_message(ids[kind_of[ch.topic]], m.log_time, m.data, m.publish_time, m.sequence + offset)
             w.finish()  # type: ignore[no-untyped-call]
@@ -316,9 +309,13 @@ def _merge(take_dir: Path, cam: CameraStream, files: list[Path], offsets: list[i
     main = part_path(take_dir, cid, 0)
     tmp = main.with_name(f".{main.name}.merge.tmp")
     journal = main.with_name(f".{main.name}.merge.json")
-    static_topics = {topic(cid, "calibration"), topic(cid, "tf")}
-    first = scan(files[0], fallback_channels=camera_channels(cid))
-    static = [(ch, m) for ch, m in first.messages if ch.topic in static_topics]
+    static_topics = _static_topics(cid)
+    static: list[tuple[Channel, Message]] = []  # the first part's, written before its first frame
+    head = ScanResult(path=files[0], file_size=files[0].stat().st_size)
+    for ch, m in iter_records_tolerant(files[0], head, fallback_channels=camera_channels(cid)):
+        if ch.topic not in static_topics:
+            break
+        static.append((ch, m))
 
     def frames() -> Iterable[tuple[Channel, Message, int]]:
         for path, offset in zip(files, offsets, strict=True):
@@ -575,10 +572,8 @@ def recover(path: Path | str, *, discard_originals: bool = False) -> RecoverRepo
     if m.status != "recording" and not _needs_repair(take_dir, m):
         log.info("take %s: every file is clean, nothing to recover", m.take_id)
         return RecoverReport(take_id=m.take_id, nothing_to_do=True)
-    results: dict[str, CameraResult] = {}
-    for cam in m.cameras:
-        mode: OriginalsMode = "discard" if discard_originals else "keep"
-        results[cam.camera_id] = recover_camera_files(take_dir, cam, originals=mode)
+    mode: OriginalsMode = "discard" if discard_originals else "keep"
+    results = {cam.camera_id: recover_camera_files(take_dir, cam, originals=mode) for cam in m.cameras}
     index: SyncIndex = {}
     for cid, r in results.items():
         for t, e in r.summary.index:

@@ -10,7 +10,7 @@ from pathlib import Path
 from mcap.records import Channel, Message
 
 from capture.errors import TakeFormatError
-from capture.index import read_index
+from capture.index import read_index, sync_stats_from_index
 from capture.mcapio import ScanResult, camera_channels, has_summary, iter_records_tolerant, topic
 from capture.reader import Take, frames_from_messages
 from capture.recover import ORIGINALS_DIR
@@ -101,11 +101,7 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
                 for c, r in rec.items()
             )
         )
-    kept = (
-        sorted(p.name for p in (t.path / ORIGINALS_DIR).glob("*.mcap"))
-        if (t.path / ORIGINALS_DIR).is_dir()
-        else []
-    )
+    kept = sorted(p.name for p in (t.path / ORIGINALS_DIR).glob("*.mcap"))
     if kept:
         size = sum((t.path / ORIGINALS_DIR / n).stat().st_size for n in kept)
         notes.append(
@@ -192,7 +188,6 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
         problems.append(str(e))
     spreads: list[float] = []
     incomplete = 0
-    missing: dict[str, int] = {}
     if index is None:
         if not any("index.json" in p for p in problems):
             problems.append("index.json is missing: run `rig takes recover` to rebuild it")
@@ -215,17 +210,16 @@ def verify(take: Take | Path | str, *, sample: int = 3) -> VerifyReport:
                     seen.add((cid, entry.record))
             if len(rig) > 1:
                 spreads.append(max(rig) - min(rig))
-            if len(entries) < len(ids):
-                incomplete += 1
-                for cid in ids - set(entries):
-                    missing[cid] = missing.get(cid, 0) + 1
         for cid, fs in frames_by_cam.items():
             lost = [s for s, v in fs.items() if v[2] is not None and (cid, s) not in seen]
             if lost:
                 problems.append(
                     f"index: {len(lost)} triggered frames of {cid} are not indexed (first: frame {lost[0]})"
                 )
+        stats = sync_stats_from_index(index, t.camera_ids)
+        incomplete = stats["incomplete_sets"]
         if incomplete:
+            missing = {c: n for c, n in stats["missing_per_camera"].items() if n}
             notes.append(
                 f"{incomplete} of {len(index)} sync sets are incomplete (missing per camera: "
                 + ", ".join(f"{c} {n}" for c, n in sorted(missing.items()))

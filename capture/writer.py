@@ -102,6 +102,18 @@ def _tf_msg(T_world_cam: list[list[float]], camera_id: str, t_ns: int) -> FrameT
     return msg
 
 
+def static_messages(cam: CameraStream, log_ns: int) -> list[tuple[str, bytes]]:
+    """(channel kind, message) of what a camera's file holds once, before its first frame: the colour (and depth)
+    calibration, and the camera's pose when it has one."""
+    cid = cam.camera_id
+    out = [("calibration", _calibration_msg(cam.colour, f"{cid}/colour", log_ns).SerializeToString())]
+    if cam.depth is not None:
+        out.append(("calibration", _calibration_msg(cam.depth, f"{cid}/depth", log_ns).SerializeToString()))
+    if cam.T_world_cam is not None:
+        out.append(("tf", _tf_msg(cam.T_world_cam, cid, log_ns).SerializeToString()))
+    return out
+
+
 def open_mcap_writer(fh: IO[bytes], compression: CompressionType, *, library: str) -> Writer:
     """An MCAP writer as every rigcap file is written: chunked, chunk and data-section CRCs on."""
     w = Writer(fh, chunk_size=CHUNK_SIZE, compression=compression, enable_crcs=True, enable_data_crcs=True)
@@ -287,9 +299,8 @@ class CameraWriter:
     def __init__(self, path: Path, cam: CameraStream, compression: CompressionType) -> None:
         self.path = path
         self.cam = cam
-        self.file = _TakeFile(path.open("xb"))
-        self.fh = cast(IO[bytes], self.file)
-        self.writer = open_mcap_writer(self.fh, compression, library="rigcap")
+        self.fh = _TakeFile(path.open("xb"))
+        self.writer = open_mcap_writer(cast(IO[bytes], self.fh), compression, library="rigcap")
         self.channels = register_camera_channels(self.writer, cam.camera_id)
         self.count = 0
         self.last_key: tuple[int, int] | None = None  # (session, sequence) of the last frame written
@@ -419,14 +430,8 @@ class CameraWriter:
             self.flush()
 
     def _write_static(self, log_ns: int, pub_ns: int, seq: int) -> None:
-        cam, cid = self.cam, self.cam.camera_id
-        calib = _calibration_msg(cam.colour, f"{cid}/colour", log_ns)
-        self._add("calibration", seq, log_ns, pub_ns, calib.SerializeToString())
-        if cam.depth is not None:
-            calib = _calibration_msg(cam.depth, f"{cid}/depth", log_ns)
-            self._add("calibration", seq, log_ns, pub_ns, calib.SerializeToString())
-        if cam.T_world_cam is not None:
-            self._add("tf", seq, log_ns, pub_ns, _tf_msg(cam.T_world_cam, cid, log_ns).SerializeToString())
+        for kind, data in static_messages(self.cam, log_ns):
+            self._add(kind, seq, log_ns, pub_ns, data)
         self.static_written = True
 
     def record_drop(
@@ -474,7 +479,7 @@ class CameraWriter:
             self.closed = True
             d = self._durable
             try:
-                self.file.close()
+                self.fh.close()
             except (
                 OSError
             ) as e:  # its buffer cannot be written either: the bytes past the cut are lost anyway

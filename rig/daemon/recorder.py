@@ -184,7 +184,7 @@ class CameraRecorder:
 
     def inject_write_error(self, err: int) -> None:
         """Test and rehearsal fault (``disk_full``, ``io_error``): the file's next write fails with ``err``."""
-        self.writer.file.fail_with(err)
+        self.writer.fh.fail_with(err)
 
     def stop(self, stop_rig_s: float | None = None, timeout_s: float = STOP_DRAIN_S) -> CameraSummary:
         """Ends the take at ``stop_rig_s`` (rig time; frames up to it are still taken and written) or, with

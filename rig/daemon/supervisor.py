@@ -92,7 +92,7 @@ class WorkerState:
         return (len(recent) - 1) / span if span > 0 else 0.0
 
 
-def _take_silence_limit_s(w: WorkerState) -> float:
+def _silence_limit_s(w: WorkerState) -> float:
     """How long a streaming worker may stay silent: longer while it records a take, and while it closes one."""
     if w.awaiting == "record_stop":
         return CLOSING_HANG_TIMEOUT_S
@@ -130,9 +130,8 @@ class Supervisor:
         loop_stall_s: float = LOOP_STALL_S,
     ) -> None:
         self.rig = rig
-        self.loop_stall_s = (
-            loop_stall_s  # a streaming worker whose main loop does not come round this long is hung
-        )
+        # a streaming worker whose main loop does not come round this long is hung
+        self.loop_stall_s = loop_stall_s
         self.startup_silence_s = startup_silence_s  # a starting worker that says nothing this long is hung
         self.events = events
         self.epoch = epoch
@@ -335,9 +334,7 @@ class Supervisor:
                         self._spawn(w)
                     continue
                 dead = w.process.exitcode is not None
-                limit = HANG_TIMEOUT_S if w.ready_at is not None else self.startup_silence_s
-                if w.ready_at is not None:
-                    limit = max(limit, _take_silence_limit_s(w))
+                limit = _silence_limit_s(w) if w.ready_at is not None else self.startup_silence_s
                 hung = not dead and now - w.last_heartbeat > limit
                 stuck = self._loop_stuck_s(w, now) if not (dead or hung) else None
                 hung = hung or stuck is not None

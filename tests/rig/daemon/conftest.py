@@ -7,7 +7,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,13 +39,23 @@ class DaemonProc:
         return subprocess.run([RIG_BIN, *args], capture_output=True, text=True, timeout=timeout, env=env)
 
 
-def start_daemon(config: Path, state_dir: Path, log: Path) -> subprocess.Popen[bytes]:
-    env = {**os.environ, "RIGCAP_CACHE": str(REPO / ".cache")}
+def start_daemon(
+    config: Path,
+    state_dir: Path,
+    log: Path,
+    *,
+    clip_frames: int = CLIP_FRAMES,
+    env: dict[str, str] | None = None,
+    preexec_fn: Callable[[], None] | None = None,
+) -> subprocess.Popen[bytes]:
+    """``rig daemon`` on a free loopback port; ``env`` adds to the environment (the checkout's clip cache unless
+    it names another), ``preexec_fn`` runs in the child before it starts (pinning, priority)."""
+    full_env = {**os.environ, "RIGCAP_CACHE": str(REPO / ".cache"), **(env or {})}
     with log.open("ab") as fh:
         return subprocess.Popen(
             [RIG_BIN, "daemon", "--config", str(config), "--state-dir", str(state_dir), "--port", "0",
-             "--sim-clip-frames", str(CLIP_FRAMES)],
-            stdout=fh, stderr=subprocess.STDOUT, env=env,
+             "--sim-clip-frames", str(clip_frames)],
+            stdout=fh, stderr=subprocess.STDOUT, env=full_env, preexec_fn=preexec_fn,
         )  # fmt: skip
 
 

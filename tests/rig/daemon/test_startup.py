@@ -27,7 +27,15 @@ from rig.config import RigConfig
 from rig.daemon.events import EventBus
 from rig.daemon.supervisor import Supervisor
 from tests.conftest import REPO, sim_4cam_at, two_camera_config
-from tests.rig.daemon.conftest import CLIP_FRAMES, RIG_BIN, DaemonProc, stop_daemon, wait_for, wait_ready
+from tests.rig.daemon.conftest import (
+    CLIP_FRAMES,
+    RIG_BIN,
+    DaemonProc,
+    start_daemon,
+    stop_daemon,
+    wait_for,
+    wait_ready,
+)
 
 #: the start-up silence limit the in-process supervisors run with: above a loaded machine's process start and
 #: imports (the worker's first message), below the preparation below
@@ -179,13 +187,8 @@ def slow_daemon(tmp_path: Path) -> Iterator[DaemonProc]:
     """A real daemon (2 cameras) whose cameras render their clips on start, slowly."""
     config = two_camera_config(tmp_path)
     state = tmp_path / "state"
-    env = {**os.environ, "RIGCAP_CACHE": str(tmp_path / "cache"), RENDER_DELAY_ENV: "3"}
-    with (tmp_path / "daemon.out").open("ab") as out:
-        proc = subprocess.Popen(
-            [RIG_BIN, "daemon", "--config", str(config), "--state-dir", str(state), "--port", "0",
-             "--sim-clip-frames", str(CLIP_FRAMES)],
-            stdout=out, stderr=subprocess.STDOUT, env=env,
-        )  # fmt: skip
+    env = {"RIGCAP_CACHE": str(tmp_path / "cache"), RENDER_DELAY_ENV: "3"}
+    proc = start_daemon(config, state, tmp_path / "daemon.out", env=env)
     try:
         url = wait_ready(proc, state)
         yield DaemonProc(proc, state, url, (state / "token").read_text().strip(), config)

@@ -26,7 +26,6 @@ from rig.daemon.takes import MAX_REJOINS, TakeSession, continue_take
 from tests.conftest import two_camera_config
 from tests.rig.daemon.conftest import (
     CLIP_FRAMES,
-    REPO,
     RIG_BIN,
     DaemonProc,
     start_daemon,
@@ -96,21 +95,14 @@ def _daemon(
         edit(data)
         config.write_text(yaml.safe_dump(data))
     state = tmp_path / "state"
-    if cpus is None:
-        proc = start_daemon(config, state, tmp_path / "daemon.out")
-    else:  # the daemon and every worker it spawns share those cores, at a low priority
-        env = {**os.environ, "RIGCAP_CACHE": str(REPO / ".cache")}
+    pin: Callable[[], None] | None = None
+    if cpus is not None:  # the daemon and every worker it spawns share those cores, at a low priority
 
         def pin() -> None:
             os.sched_setaffinity(0, cpus)
             os.nice(nice)
 
-        with (tmp_path / "daemon.out").open("ab") as out:
-            proc = subprocess.Popen(
-                [RIG_BIN, "daemon", "--config", str(config), "--state-dir", str(state), "--port", "0",
-                 "--sim-clip-frames", str(CLIP_FRAMES)],
-                stdout=out, stderr=subprocess.STDOUT, env=env, preexec_fn=pin,
-            )  # fmt: skip
+    proc = start_daemon(config, state, tmp_path / "daemon.out", preexec_fn=pin)
     try:
         d = DaemonProc(proc, state, wait_ready(proc, state), (state / "token").read_text().strip(), config)
         r = d.cli("stream", "start")

@@ -8,7 +8,6 @@ the HTTP API; the accepted calibration is compared with the simulator's true cam
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,7 +16,16 @@ import numpy as np
 import pytest
 import yaml
 
-from tests.rig.daemon.conftest import REPO, RIG_BIN, DaemonProc, stop_daemon, wait_for, wait_ready, warm_clips
+from tests.rig.daemon.conftest import (
+    REPO,
+    RIG_BIN,
+    DaemonProc,
+    start_daemon,
+    stop_daemon,
+    wait_for,
+    wait_ready,
+    warm_clips,
+)
 
 WIZARD_RIG = REPO / "configs" / "rigs" / "sim-4cam-wizard.yaml"
 FULL_POSES = 80  # operator poses in the 4-camera session's clip
@@ -42,13 +50,7 @@ def _rig_config(tmp: Path, *, cameras: int, point_away: str | None = None) -> Pa
 def _start(tmp: Path, config: Path, poses: int) -> DaemonProc:
     warm_clips(config, poses)
     state = tmp / "state"
-    env = {**os.environ, "RIGCAP_CACHE": str(REPO / ".cache")}
-    with (tmp / "daemon.out").open("ab") as fh:
-        proc = subprocess.Popen(
-            [RIG_BIN, "daemon", "--config", str(config), "--state-dir", str(state), "--port", "0",
-             "--sim-clip-frames", str(poses)],
-            stdout=fh, stderr=subprocess.STDOUT, env=env,
-        )  # fmt: skip
+    proc = start_daemon(config, state, tmp / "daemon.out", clip_frames=poses)
     url = wait_ready(proc, state)
     d = DaemonProc(proc, state, url, (state / "token").read_text().strip(), config)
     with d.client() as c:
