@@ -80,7 +80,11 @@ def test_every_fault_in_one_take_is_a_gap_and_nothing_else_is_lost(tmp_path: Pat
     epochs = m.sync_stats["epochs"]
     assert [e["mode"] for e in epochs] == ["hardware", "software"], epochs
     switch = float(epochs[1]["from_rig_s"])
-    assert sum(1 for f in frames0 if f.rig_ts_s > switch) >= (stop - switch - 1.0) * FPS
+    # after the switch cam0 records on: its frames there, plus the gap its pipeline's reopen cost (however long a
+    # loaded machine takes to reopen it), cover the rest of the take
+    after = sum(1 for f in frames0 if f.rig_ts_s > switch)
+    reopen = sum(g.count for g in gaps["cam0"] if g.rig_ts_s is not None and g.rig_ts_s >= switch - 1.0 / FPS)
+    assert after >= FPS and abs(after + reopen - (stop - switch) * FPS) <= 2, (after, reopen, gaps["cam0"])
     assert (
         len({f.session for f in frames0}) >= 2
     )  # the reconnect's and the reopen's sessions (restarts: parts)
