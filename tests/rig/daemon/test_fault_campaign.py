@@ -80,11 +80,20 @@ def test_every_fault_in_one_take_is_a_gap_and_nothing_else_is_lost(tmp_path: Pat
     epochs = m.sync_stats["epochs"]
     assert [e["mode"] for e in epochs] == ["hardware", "software"], epochs
     switch = float(epochs[1]["from_rig_s"])
-    # after the switch cam0 records on: its frames there, plus the gap its pipeline's reopen cost (however long a
-    # loaded machine takes to reopen it), cover the rest of the take
+    # after the switch cam0 records on: its frames there, plus the part of its gaps that lies after the switch (a
+    # restart from an earlier fault still running, the pipeline's reopen: however long a loaded machine takes),
+    # cover the rest of the take. A gap spans the frame periods after its last recorded frame
     after = sum(1 for f in frames0 if f.rig_ts_s > switch)
-    reopen = sum(g.count for g in gaps["cam0"] if g.rig_ts_s is not None and g.rig_ts_s >= switch - 1.0 / FPS)
-    assert after >= FPS and abs(after + reopen - (stop - switch) * FPS) <= 2, (after, reopen, gaps["cam0"])
+    spans = [(g.rig_ts_s, g.rig_ts_s + g.count / FPS) for g in gaps["cam0"] if g.rig_ts_s is not None]
+    overlapping = [(a, b) for a, b in spans if b > switch and a < stop]
+    in_gaps = sum((min(b, stop) - max(a, switch)) * FPS for a, b in overlapping)
+    expected = (stop - switch) * FPS
+    assert after >= FPS and abs(after + in_gaps - expected) <= 2 + len(overlapping), (
+        after,
+        in_gaps,
+        expected,
+        gaps["cam0"],
+    )
     assert (
         len({f.session for f in frames0}) >= 2
     )  # the reconnect's and the reopen's sessions (restarts: parts)
