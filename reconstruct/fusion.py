@@ -265,6 +265,10 @@ class TSDFFusion:
     def camera_ids(self) -> list[str]:
         return list(self._cams)
 
+    def camera(self, camera_id: str) -> FusionCamera:
+        """The camera as calibrated (``T_world_cam``, depth and colour models)."""
+        return self._cams[camera_id].camera
+
     def undistorter(self, camera_id: str) -> DepthUndistorter:
         """The camera's undistortion onto its pinhole canvas (``K``, ``width``, ``height``, ``colour``)."""
         return self._cams[camera_id].undistort
@@ -374,8 +378,11 @@ class TSDFFusion:
             result[empty] = self.far_mm
         return result
 
-    def fuse(self, sync_set: dict[str, Frame]) -> FusionResult:
-        """Fuses one sync set ({camera_id: frame}); cameras missing from the set are skipped."""
+    def fuse(self, sync_set: dict[str, Frame], extra: list[tuple[str, U16]] | None = None) -> FusionResult:
+        """Fuses one sync set ({camera_id: frame}); cameras missing from the set are skipped. ``extra``: more
+        depth maps to integrate beside the set's own, each (camera id, depth): already cleaned, on that
+        camera's undistorted canvas (:meth:`undistorter`), uint16 mm, 0 = no depth (they carve nothing), seen
+        through that camera and coloured by its image of this set (sliding-window fusion's warped neighbours)."""
         p = self.params
         t0 = time.perf_counter()
         jobs = [
@@ -384,6 +391,12 @@ class TSDFFusion:
             if (frame := sync_set.get(cid)) is not None and frame.depth_mm is not None
         ]
         inputs = list(self._threads.map(self._prepare_one, jobs))
+        colour_of = {prep.cam.camera.camera_id: prep.colour for prep in inputs}
+        for cid, depth in extra or []:
+            if cid not in colour_of:
+                raise ReconstructError(f"extra depth for camera {cid}, which has no frame in this sync set")
+            up = upsample_depth(depth, p.depth_upsample, self.far_mm, p.upsample_jump_rel)
+            inputs.append(_Prepared(self._cams[cid], depth, up, colour_of[cid]))
         if not inputs:
             raise ReconstructError(
                 f"sync set has no depth from any calibrated camera (cameras in set: {sorted(sync_set)}, "
@@ -424,13 +437,14 @@ class TSDFFusion:
             points, rgb = self._points(inputs)
         timings = {"prepare": t1 - t0, "integrate": t2 - t1, "mesh": t3 - t2, "clean": t4 - t3}
         stats = {
-            "cameras": len(inputs),
+            "cameras": len(jobs),
+            **({"extra_depth_maps": len(extra)} if extra else {}),
             "blocks": n_blocks,
             "triangles_raw": n_raw,
             "triangles": mesh.n_triangles,
             "vertices": mesh.n_vertices,
         }
-        log.debug("fused %d cameras: %s", len(inputs), stats)
+        log.debug("fused %d depth maps: %s", len(inputs), stats)
         return FusionResult(mesh, points, rgb, timings, stats)
 
     def _blocks_of(self, prep: _Prepared) -> o3c.Tensor:

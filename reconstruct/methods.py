@@ -57,6 +57,12 @@ METHODS: dict[str, MethodInfo] = {
     "tsdf": MethodInfo(
         "tsdf", "reconstruct.tsdf_method", "per-frame multi-view TSDF fusion (Open3D VoxelBlockGrid)"
     ),
+    "tsdf-window": MethodInfo(
+        "tsdf-window",
+        "reconstruct.window_method",
+        "sliding-window TSDF fusion: each frame fused with its neighbours' depth, warped into it by a non-rigid "
+        "multi-view tracker (Function4D's dynamic sliding fusion)",
+    ),
     "pifu": MethodInfo(
         "pifu",
         "reconstruct.pifu_method",

@@ -80,11 +80,25 @@ class SurfaceQuery:
 
     def closest(self, points: F64) -> tuple[F64, F64]:
         """Distance (n,) to the surface and the unit normal (n, 3) of the closest triangle."""
-        q = tensor((points - self.origin).astype(np.float32))
-        r = self.scene.compute_closest_points(q)
-        cp = r["points"].numpy().astype(np.float64)
-        d = np.linalg.norm(cp - (points - self.origin), axis=1)
-        return d, r["primitive_normals"].numpy().astype(np.float64)
+        offset, normals = self._closest_offset(points)
+        return np.linalg.norm(offset, axis=1), normals
+
+    def signed_distance(self, points: F64) -> F64:
+        """Distance (n,) to the surface, positive where the point lies on the outer side of the closest
+        triangle (its face normal; triangles wound counter-clockwise seen from outside), negative behind it.
+        Needs no closed mesh (unlike ray parity), so it holds for open reconstructions with holes; a zero-area
+        closest triangle (no normal) counts as outside."""
+        offset, normals = self._closest_offset(points)
+        d = np.linalg.norm(offset, axis=1)
+        out: F64 = np.where(np.sum(offset * normals, axis=1) < 0.0, -d, d)
+        return out
+
+    def _closest_offset(self, points: F64) -> tuple[F64, F64]:
+        """Per point, point minus its closest surface point (n, 3) and that triangle's unit normal (n, 3)."""
+        rel = points - self.origin
+        r = self.scene.compute_closest_points(tensor(rel.astype(np.float32)))
+        offset: F64 = rel - r["points"].numpy().astype(np.float64)
+        return offset, r["primitive_normals"].numpy().astype(np.float64)
 
 
 _OUTER_CACHE: OrderedDict[bytes, tuple[MeshData, float]] = OrderedDict()

@@ -170,52 +170,161 @@ def register(app: typer.Typer) -> None:
             int, typer.Option(min=1000, max=10_000_000, help="surface samples per mesh")
         ] = 100_000,
         seed: Annotated[int, typer.Option(min=0, help="sampling seed")] = 0,
+        compare: Annotated[
+            Path | None,
+            typer.Option(
+                "--compare",
+                help="a second job folder of the same take (e.g. window fusion against per-frame): evaluated "
+                "too, and set beside the first",
+            ),
+        ] = None,
+        picture: Annotated[
+            Path | None,
+            typer.Option(
+                "--picture",
+                help="write a PNG: the same frames of the truth and of each job side by side, and their "
+                "flicker over time",
+            ),
+        ] = None,
+        picture_frames: Annotated[
+            str | None,
+            typer.Option(
+                "--picture-frames",
+                help="trigger indices A:B for --picture (default: the first 6 frames every job has done)",
+            ),
+        ] = None,
         as_json: Annotated[bool, typer.Option("--json", help="print machine-readable JSON")] = False,
     ) -> None:
         """Metrics of a job's meshes against ground truth (cm): Chamfer, both point-to-surface directions,
-        normal consistency, F-score at 0.5/1/2 cm, completeness; written into the job's manifest too."""
+        normal consistency, F-score at 0.5/1/2 cm, completeness; over consecutive frames, flicker (mm). Written
+        into the job's manifest too."""
         from reconstruct.evaluation import evaluate_job
+        from reconstruct.jobspec import parse_frames
+        from reconstruct.preview import write_job_comparison
 
+        jobs = [result_dir] if compare is None else [result_dir, compare]
         try:
+            frames = None
+            if picture is not None and picture_frames is not None:  # checked before the long part
+                frames = parse_frames(picture_frames, _common_done_frames(jobs))
+            reports = []
             with Progress(
-                TextColumn("eval"), BarColumn(), MofNCompleteColumn(), console=err_console, disable=as_json
+                TextColumn("eval {task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                console=err_console,
+                disable=as_json,
             ) as bar:
-                task = bar.add_task("eval", total=None)
-                report = evaluate_job(
-                    result_dir,
-                    gt,
-                    samples,
-                    seed,
-                    progress=lambda n, total: bar.update(task, completed=n, total=total),
-                )
+                for job_dir in jobs:
+                    task = bar.add_task(escape(job_dir.name), total=None)
+                    reports.append(
+                        evaluate_job(job_dir, gt, samples, seed, progress=_bar_progress(bar, task))
+                    )
+            drawn = None
+            if picture is not None:
+                drawn = write_job_comparison(jobs, picture, gt_take=gt, frames=frames)
         except _user_errors() as e:
             raise RigError(str(e)) from e
         if as_json:
-            print(json.dumps(report, indent=2))
+            out: dict[str, Any] = dict(reports[0])
+            if compare is not None:
+                out["compare"] = {"job": str(compare), **reports[1]}
+            if drawn is not None:
+                out["picture"] = drawn
+            print(json.dumps(out, indent=2))
             return
-        table = Table(title=f"rig eval {escape(str(result_dir))} (cm)")
-        cols = {
-            "chamfer_cm": "chamfer",
-            "accuracy_cm": "rec->gt",
-            "completeness_cm": "gt->rec",
-            "fscore@0.5cm": "F@0.5",
-            "fscore@1cm": "F@1",
-            "fscore@2cm": "F@2",
-            "completeness@1cm": "compl@1",
-            "normal_consistency": "normals",
-        }
-        table.add_column("frame")
-        for label in cols.values():
-            table.add_column(label, justify="right")
-        for ti, m in sorted(report["frames"].items(), key=lambda kv: int(kv[0])):
-            table.add_row(ti, *(f"{m[c]:.3f}" for c in cols))
-        s = report["summary"]
-        table.add_row("mean", *(f"{s[c]['mean']:.3f}" for c in cols), style="bold")
-        console.print(table)
+        for job_dir, report in zip(jobs, reports, strict=True):
+            _print_eval_table(job_dir, report)
         console.print(
             "rec->gt = accuracy (reconstruction to truth), gt->rec = completeness (truth to reconstruction), "
-            "chamfer = their mean; compl@1 = share of the truth within 1 cm"
+            "chamfer = their mean; compl@1 = share of the truth within 1 cm; flicker = mean |e_t - e_t-1| "
+            "over fixed true surface points (frame t against t-1; e = signed distance to the reconstruction, capped "
+            "at 30 mm), |e| = its mean size"
         )
+        if compare is not None:
+            _print_comparison(jobs, reports)
+        if drawn is not None:
+            console.print(
+                f"picture: {escape(str(drawn['path']))} ({drawn['width_px']}x{drawn['height_px']} px, "
+                f"frames {', '.join(map(str, drawn['frames']))})"
+            )
+
+
+def _common_done_frames(jobs: list[Path]) -> list[int]:
+    """The trigger indices every job folder has a mesh of."""
+    from reconstruct.jobspec import read_job_manifest
+
+    done = [
+        {
+            r.trigger_index
+            for r in read_job_manifest(j).frames.values()
+            if r.status == "done" and "mesh" in r.outputs
+        }
+        for j in jobs
+    ]
+    return sorted(set.intersection(*done))
+
+
+def _bar_progress(bar: Progress, task: Any) -> Any:
+    """A progress callback (done, total) that moves one task of ``bar``."""
+
+    def update(n: int, total: int) -> None:
+        bar.update(task, completed=n, total=total)
+
+    return update
+
+
+EVAL_COLUMNS = {
+    "chamfer_cm": "chamfer",
+    "accuracy_cm": "rec->gt",
+    "completeness_cm": "gt->rec",
+    "fscore@0.5cm": "F@0.5",
+    "fscore@1cm": "F@1",
+    "fscore@2cm": "F@2",
+    "completeness@1cm": "compl@1",
+    "normal_consistency": "normals",
+    "flicker_mm": "flicker mm",
+    "fixed_point_abs_error_mm": "|e| mm",
+}
+
+
+def _cell(value: Any) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def _print_eval_table(job_dir: Path, report: dict[str, Any]) -> None:
+    table = Table(title=f"rig eval {escape(str(job_dir))} (cm; flicker and |e| in mm)")
+    table.add_column("frame")
+    for label in EVAL_COLUMNS.values():
+        table.add_column(label, justify="right")
+    for ti, m in sorted(report["frames"].items(), key=lambda kv: int(kv[0])):
+        table.add_row(ti, *(_cell(m.get(c)) for c in EVAL_COLUMNS))
+    s = report["summary"]
+    table.add_row("mean", *(_cell(s.get(c, {}).get("mean")) for c in EVAL_COLUMNS), style="bold")
+    console.print(table)
+    temporal = report.get("temporal") or {}
+    if temporal.get("flicker_mm") is not None:
+        console.print(
+            f"flicker {temporal['flicker_mm']:.3f} mm over {len(temporal['pairs'])} frame pairs, "
+            f"|e| {temporal['abs_error_mm']:.3f} mm ({temporal['samples']} fixed true surface points)"
+        )
+    elif temporal.get("skipped"):
+        console.print(f"no flicker: {escape(temporal['skipped'])}")
+
+
+def _print_comparison(jobs: list[Path], reports: list[dict[str, Any]]) -> None:
+    """The summary means of two jobs side by side, with their ratio (second / first)."""
+    a, b = (r["summary"] for r in reports)
+    table = Table(title="comparison (mean over frames)")
+    table.add_column("figure")
+    for job_dir in jobs:
+        table.add_column(escape(job_dir.name), justify="right")
+    table.add_column("second / first", justify="right")
+    for key, label in EVAL_COLUMNS.items():
+        va, vb = a.get(key, {}).get("mean"), b.get(key, {}).get("mean")
+        ratio = vb / va if va and vb is not None else None
+        table.add_row(label, _cell(va), _cell(vb), _cell(ratio))
+    console.print(table)
 
 
 def _run_one(job: Any, as_json: bool, run_job: Any) -> dict[str, Any]:

@@ -55,8 +55,71 @@ def test_eval_prints_and_records_metrics(job: Path, takes: SimTakes) -> None:
     manifest = json.loads((job / "job.json").read_text())
     assert manifest["frames"]["0"]["metrics"]["chamfer_cm"] == m["chamfer_cm"]
     assert manifest["evaluation"]["summary"]["frames"] == 1
+    # one frame: no flicker, and the reason is recorded
+    assert "flicker_mm" not in report["summary"] and "consecutive" in report["temporal"]["skipped"]
+    assert manifest["evaluation"]["temporal"] == report["temporal"]
     table = rig("eval", job, "--gt", takes.subject, "--samples", "5000")
     assert table.returncode == 0 and "completeness" in table.stdout and "chamfer" in table.stdout
+    assert "no flicker" in table.stdout
+
+
+@pytest.fixture(scope="module")
+def two_jobs(takes: SimTakes, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A job of frames 0 and 1, and a copy of it whose frame 1 mesh is moved 4 mm outwards (a flickering method)."""
+    import shutil
+
+    import numpy as np
+    import open3d as o3d
+
+    from reconstruct.meshdata import MeshData, read_mesh, write_mesh
+
+    root = tmp_path_factory.mktemp("cli-two")
+    a, b = root / "per-frame", root / "pushed"
+    proc = rig(
+        "reconstruct", takes.subject, "--out", a, "--calib", "gt", "--background", takes.empty,
+        "--preset", "tsdf-fast", "--param", "voxel_size_m=0.008", "--frames", "0:2", "--workers", "1", "--json",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    shutil.copytree(a, b)
+    rel = json.loads((b / "job.json").read_text())["frames"]["1"]["outputs"]["mesh"]
+    mesh = read_mesh(b / rel)
+    o3 = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(mesh.vertices_m), o3d.utility.Vector3iVector(mesh.triangles)
+    )
+    o3.compute_vertex_normals()  # frame 1 moved 4 mm outwards: every fixed point's error changes by ~4 mm
+    write_mesh(MeshData(mesh.vertices_m + 0.004 * np.asarray(o3.vertex_normals), mesh.triangles), b / rel)
+    return a, b
+
+
+def test_eval_compares_two_jobs_with_flicker_and_a_picture(
+    two_jobs: tuple[Path, Path], takes: SimTakes, tmp_path: Path
+) -> None:
+    a, b = two_jobs
+    png = tmp_path / "cmp.png"
+    proc = rig(
+        "eval", a, "--gt", takes.subject, "--samples", "5000", "--compare", b, "--picture", png, "--json"
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert "flicker_mm" not in report["frames"]["0"] and report["frames"]["1"]["flicker_mm"] > 0
+    assert report["temporal"]["pairs"] == [[0, 1]]
+    flicker_a = report["summary"]["flicker_mm"]["mean"]
+    assert 0.3 < flicker_a < 10.0
+    other = report["compare"]
+    assert other["job"] == str(b) and other["summary"]["flicker_mm"]["mean"] > flicker_a + 1.0
+    assert json.loads((b / "job.json").read_text())["evaluation"]["temporal"]["flicker_mm"] is not None
+    pic = report["picture"]
+    assert pic["frames"] == [0, 1] and pic["rows"] == ["truth", "per-frame", "pushed"]
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = rig("eval", a, "--gt", takes.subject, "--samples", "1000", "--compare", b)
+    assert table.returncode == 0, table.stderr
+    assert "flicker" in table.stdout and "second / first" in table.stdout
+    proc = rig(
+        "eval", a, "--gt", takes.subject, "--samples", "5000", "--picture", png, "--picture-frames", "5:9"
+    )
+    assert (
+        proc.returncode == 2 and "selects no trigger index" in proc.stderr and "Traceback" not in proc.stderr
+    )
 
 
 def test_second_run_from_a_spec_file_has_nothing_to_do(job: Path, takes: SimTakes, tmp_path: Path) -> None:

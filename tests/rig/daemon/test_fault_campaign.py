@@ -31,8 +31,17 @@ def test_every_fault_in_one_take_is_a_gap_and_nothing_else_is_lost(tmp_path: Pat
         with d.client() as c:
             c.post("/api/record/start", json={"take": "campaign", "duration_s": 40.0}).raise_for_status()
             t0 = time.monotonic()
+            restarts: dict[str, int] = {}  # per camera, the faults posted so far that restart its worker
             for at, kind, cam, duration in CAMPAIGN:
                 time.sleep(max(0.0, t0 + at - time.monotonic()))
+                if cam is not None and restarts.get(cam):
+                    # the faults are one after another: a camera whose worker restarts from an earlier fault
+                    # takes the next one after it rejoined the take and recorded in its new part (a loaded
+                    # machine may take seconds to restart it; a fault before it recorded again would make one
+                    # gap of both)
+                    _wait_resumed(d, cam, restarts[cam])
+                if kind in ("crash", "hang", "kill") and cam is not None:
+                    restarts[cam] = restarts.get(cam, 0) + 1
                 if cam is None:
                     r = c.post("/api/trigger-box/fault", json={"kind": kind})
                 else:
@@ -99,6 +108,19 @@ def test_every_fault_in_one_take_is_a_gap_and_nothing_else_is_lost(tmp_path: Pat
     )  # the reconnect's and the reopen's sessions (restarts: parts)
     report = verify(take.path)
     assert report.ok, report.problems
+
+
+def _wait_resumed(d: Any, cam: str, count: int) -> None:
+    """Until ``cam`` has resumed recording ``count`` times in this take, then one second more if it just did."""
+    deadline = time.monotonic() + 60.0
+    waited = False
+    while sum(1 for e in _events(d) if e["kind"] == "record_resumed" and e.get("camera") == cam) < count:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{cam} did not resume recording: {[e['kind'] for e in _events(d)][-30:]}")
+        waited = True
+        time.sleep(0.25)
+    if waited:
+        time.sleep(1.0)
 
 
 def _wait_committed(d: Any) -> dict[str, Any]:
