@@ -32,6 +32,8 @@ BENCHMARKS = [
     "bench_fusion_params",
     "bench_pifu",
     "bench_jobs",
+    "bench_temporal",
+    "bench_buried",
 ]
 
 

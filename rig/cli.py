@@ -225,7 +225,14 @@ def demo(
             f"reconstruction: {METHOD_NAMES[rec3d['method']]}",
             f"{rec3d['frames']} frames in {rec3d['seconds']} s ({rec3d['calibration']} calibration): "
             f"Chamfer {rec3d['chamfer_cm']} cm (accuracy {rec3d['accuracy_cm']}, completeness "
-            f"{rec3d['completeness_cm']}), F@1cm {rec3d['fscore@1cm']} -> {rec3d['job']}",
+            f"{rec3d['completeness_cm']}), F@1cm {rec3d['fscore@1cm']}"
+            + (f", flicker {rec3d['flicker_mm']} mm" if rec3d.get("flicker_mm") is not None else "")
+            + (
+                f" ({rec3d['chamfer_vs_per_frame']}x / {rec3d.get('flicker_vs_per_frame')}x per-frame)"
+                if "chamfer_vs_per_frame" in rec3d
+                else ""
+            )
+            + f" -> {rec3d['job']}",
         )
     if report.get("not_yet"):
         table.add_row(" / ".join(report["not_yet"]), "not in the demo yet")

@@ -137,6 +137,15 @@ def run_demo(
     report["stages"]["reconstruct"] = _reconstruct(
         out / "takes" / "demo-subject", out / "reconstruct", calib, progress
     )
+    # temporal fusion on the same frames: each fused with its tracked neighbours, measured beside per-frame
+    window = _reconstruct(
+        out / "takes" / "demo-subject", out / "reconstruct-window", calib, progress, "tsdf-window"
+    )
+    per_frame = report["stages"]["reconstruct"]
+    for key in ("chamfer_cm", "flicker_mm"):
+        if window.get(key) is not None and per_frame.get(key):
+            window[f"{key.split('_')[0]}_vs_per_frame"] = round(window[key] / per_frame[key], 3)
+    report["stages"]["reconstruct_tsdf-window"] = window
     for method in PIFU_METHODS:  # the shipped models, on the same frames
         report["stages"][f"reconstruct_{method}"] = _reconstruct(
             out / "takes" / "demo-subject", out / f"reconstruct-{method}", calib, progress, method
@@ -189,6 +198,7 @@ def _record(
 PIFU_METHODS = ("pifu", "pifu-rgbd")
 METHOD_NAMES = {
     "tsdf": "TSDF fusion",
+    "tsdf-window": "sliding-window TSDF fusion (tracked neighbours)",
     "pifu": "PIFu (RGB, shipped model)",
     "pifu-rgbd": "PIFu-RGBD (shipped model)",
 }
@@ -208,6 +218,10 @@ def _reconstruct(
     t0 = time.perf_counter()
     manifest = run_job(JobSpec(take=take, out=job_dir, method=method, calib=calib, evaluate=True))
     summary = (manifest.evaluation or {}).get("summary", {})
+    if method.startswith("tsdf") and len(manifest.frames) > 1:
+        from reconstruct.evaluation import evaluate_job
+
+        summary = evaluate_job(job_dir, take)["summary"]  # adds the flicker over consecutive frames
 
     def mean(key: str) -> float | None:
         v = summary.get(key)
@@ -225,6 +239,7 @@ def _reconstruct(
         "completeness_cm": mean("completeness_cm"),
         "fscore@1cm": mean("fscore@1cm"),
         "completeness@1cm": mean("completeness@1cm"),
+        "flicker_mm": mean("flicker_mm"),
     }
 
 

@@ -44,6 +44,11 @@ def test_demo_runs_the_whole_job(tmp_path: Path) -> None:
     rec3d = report["stages"]["reconstruct"]
     assert rec3d["status"] == "complete" and rec3d["frames"] == 2
     assert rec3d["chamfer_cm"] < 1.0 and rec3d["fscore@1cm"] > 0.8  # TSDF fusion against the true surface
+    # temporal fusion on the same two frames: each fused with the other, tracked; both measured for flicker
+    window = report["stages"]["reconstruct_tsdf-window"]
+    assert window["status"] == "complete" and window["frames"] == 2
+    assert window["chamfer_cm"] < rec3d["chamfer_cm"] and window["chamfer_vs_per_frame"] < 1.0, window
+    assert rec3d["flicker_mm"] > 0 and window["flicker_mm"] > 0
     rgb, rgbd = report["stages"]["reconstruct_pifu"], report["stages"]["reconstruct_pifu-rgbd"]
     assert rgb["status"] == rgbd["status"] == "complete" and rgb["frames"] == rgbd["frames"] == 2
     # the shipped models on the demo's subject (a skirt: measured 2.0 cm RGB, 0.41 cm RGB-D, fusion 0.76 cm)

@@ -237,6 +237,7 @@ def assemble_point_to_point(
     cols: I32,
     x: F64,
     targets: F64,
+    tnormals: F64,
     v: F64,
     anchors: I32,
     weights: F64,
@@ -245,16 +246,35 @@ def assemble_point_to_point(
     weight: float,
     delta: float,
 ) -> float:
-    """Adds the point-to-point residuals ``x - target`` (3 per match; Huber ``delta`` on their length, times
-    ``weight``) of sparse matches (source points ``v`` warped to ``x``) to ``H`` and ``b``; returns their
-    energy."""
+    """Adds the residuals ``P (x - target)`` of sparse matches (source points ``v`` warped to ``x``; 3 per match,
+    Huber ``delta`` on their length, times ``weight``) to ``H`` and ``b``; returns their energy. ``P`` projects
+    onto the target's tangent plane (``I - n n^T`` with the target normal ``n`` of ``tnormals``; a zero normal
+    keeps the whole point-to-point residual): a match lifted with depth is noisy along the camera ray, i.e.
+    along the normal, which the depth term measures better, while its tangential part is what depth cannot
+    see."""
     K = anchors.shape[1]
     J = np.zeros((K, 3, 6))
+    P = np.eye(3)
     energy = 0.0
     for s in range(v.shape[0]):
-        e0 = x[s, 0] - targets[s, 0]
-        e1 = x[s, 1] - targets[s, 1]
-        e2 = x[s, 2] - targets[s, 2]
+        n0 = tnormals[s, 0]
+        n1 = tnormals[s, 1]
+        n2 = tnormals[s, 2]
+        P[0, 0] = 1.0 - n0 * n0
+        P[0, 1] = -n0 * n1
+        P[0, 2] = -n0 * n2
+        P[1, 0] = -n1 * n0
+        P[1, 1] = 1.0 - n1 * n1
+        P[1, 2] = -n1 * n2
+        P[2, 0] = -n2 * n0
+        P[2, 1] = -n2 * n1
+        P[2, 2] = 1.0 - n2 * n2
+        d0 = x[s, 0] - targets[s, 0]
+        d1 = x[s, 1] - targets[s, 1]
+        d2 = x[s, 2] - targets[s, 2]
+        e0 = P[0, 0] * d0 + P[0, 1] * d1 + P[0, 2] * d2
+        e1 = P[1, 0] * d0 + P[1, 1] * d1 + P[1, 2] * d2
+        e2 = P[2, 0] * d0 + P[2, 1] * d1 + P[2, 2] * d2
         norm = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
         wr = weight * _huber(norm, delta)
         energy += wr * norm * norm
@@ -280,6 +300,14 @@ def assemble_point_to_point(
             for r in range(3):
                 for o in range(3):
                     J[a, r, 3 + o] = w if r == o else 0.0
+            # the projected residual's Jacobian: P J
+            for p in range(6):
+                c0 = J[a, 0, p]
+                c1 = J[a, 1, p]
+                c2 = J[a, 2, p]
+                J[a, 0, p] = P[0, 0] * c0 + P[0, 1] * c1 + P[0, 2] * c2
+                J[a, 1, p] = P[1, 0] * c0 + P[1, 1] * c1 + P[1, 2] * c2
+                J[a, 2, p] = P[2, 0] * c0 + P[2, 1] * c1 + P[2, 2] * c2
         for a in range(K):
             if weights[s, a] == 0.0:
                 continue
@@ -452,12 +480,16 @@ def point_to_plane_energy(
 
 
 @nb.njit(cache=True, nogil=True)
-def point_to_point_energy(x: F64, targets: F64, weight: float, delta: float) -> float:
+def point_to_point_energy(x: F64, targets: F64, tnormals: F64, weight: float, delta: float) -> float:
     energy = 0.0
     for s in range(x.shape[0]):
-        e0 = x[s, 0] - targets[s, 0]
-        e1 = x[s, 1] - targets[s, 1]
-        e2 = x[s, 2] - targets[s, 2]
+        d0 = x[s, 0] - targets[s, 0]
+        d1 = x[s, 1] - targets[s, 1]
+        d2 = x[s, 2] - targets[s, 2]
+        dn = d0 * tnormals[s, 0] + d1 * tnormals[s, 1] + d2 * tnormals[s, 2]
+        e0 = d0 - dn * tnormals[s, 0]
+        e1 = d1 - dn * tnormals[s, 1]
+        e2 = d2 - dn * tnormals[s, 2]
         a = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
         energy += weight * (a * a if a <= delta else delta * (2.0 * a - delta))
     return energy

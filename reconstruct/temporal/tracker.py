@@ -316,13 +316,27 @@ def identity_field(graph: DeformationGraph) -> WarpField:
 
 @dataclass(frozen=True, slots=True)
 class Matches:
-    """Sparse correspondences: source points (M, 3) at the source frame and their targets (M, 3)."""
+    """Sparse correspondences: source points (M, 3) at the source frame and their targets (M, 3); with the
+    target's unit normals (M, 3) only their tangential part counts (zero rows: all of it)."""
 
     source: F64
     target: F64
+    normals: F64 | None = None
 
     def __len__(self) -> int:
         return int(self.source.shape[0])
+
+    @staticmethod
+    def concatenate(parts: list[Matches]) -> Matches:
+        """Several cameras' matches as one set (normals kept where every part has them)."""
+        if not parts:
+            return Matches(np.zeros((0, 3)), np.zeros((0, 3)))
+        normals = None
+        if all(m.normals is not None for m in parts):
+            normals = np.concatenate([m.normals for m in parts if m.normals is not None])
+        return Matches(
+            np.concatenate([m.source for m in parts]), np.concatenate([m.target for m in parts]), normals
+        )
 
 
 def _pattern(n: int, groups: list[I32], edges: I32) -> tuple[I64, I32]:
@@ -365,10 +379,13 @@ class _Problem:
         if matches is not None and len(matches) and params.feature_weight > 0:
             self.mv = np.ascontiguousarray(matches.source, np.float64)
             self.mt = np.ascontiguousarray(matches.target, np.float64)
+            mn = matches.normals if matches.normals is not None else np.zeros_like(self.mt)
+            self.mn = np.ascontiguousarray(mn, np.float64)
             self.midx, self.mw, _ = graph.skin(self.mv)
         else:
             self.mv = np.zeros((0, 3))
             self.mt = np.zeros((0, 3))
+            self.mn = np.zeros((0, 3))
             self.midx = np.zeros((0, self.idx.shape[1]), np.int32)
             self.mw = np.zeros((0, self.idx.shape[1]))
         N = graph.nodes.shape[0]
@@ -414,7 +431,7 @@ class _Problem:
             self.a_point, self.a_q, self.a_qn, count, self.x, 1.0, p.huber_m
         )
         if self.mv.shape[0]:
-            e += kernels.point_to_point_energy(self.mx, self.mt, p.feature_weight, p.feature_huber_m)
+            e += kernels.point_to_point_energy(self.mx, self.mt, self.mn, p.feature_weight, p.feature_huber_m)
         if smooth:
             e += kernels.smoothness_energy(self.graph.edges, self.graph.nodes, R, t, p.smooth_weight)
         return e
@@ -444,7 +461,7 @@ class _Problem:
             )  # fmt: skip
             if self.mv.shape[0]:
                 kernels.assemble_point_to_point(
-                    H, b, self.row_ptr, self.cols, self.mx, self.mt, self.mv, self.midx, self.mw, g, R,
+                    H, b, self.row_ptr, self.cols, self.mx, self.mt, self.mn, self.mv, self.midx, self.mw, g, R,
                     p.feature_weight, p.feature_huber_m,
                 )  # fmt: skip
             if smooth and self.graph.edges.size:
@@ -566,6 +583,7 @@ def flow_matches(
     target: DepthView,
     source_points: F32,
     target_points: F32,
+    target_normals: F32 | None = None,
     *,
     per_camera: int = 600,
     max_motion_m: float = 0.15,
@@ -573,7 +591,8 @@ def flow_matches(
     seed: int = 0,
 ) -> Matches:
     """Sparse 3-D matches from dense optical flow (OpenCV DIS) between one camera's colour at the source and
-    the target frame, lifted with each frame's depth (``*_points``: world point maps (H, W, 3), zero = none):
+    the target frame, lifted with each frame's depth (``*_points``: world point maps (H, W, 3), zero = none;
+    with ``target_normals`` the matches carry the target's normals, so only their tangential part counts):
     forward-backward consistent to ``fb_max_px``, moving less than ``max_motion_m``, at most ``per_camera``
     of them spread at random over the pixels with depth in both frames."""
     if source.colour is None or target.colour is None:
@@ -598,9 +617,10 @@ def flow_matches(
     fb = np.hypot(u1 + back[:, 0] - cols, v1 + back[:, 1] - rows)
     p0 = source_points[rows, cols].astype(np.float64)
     p1 = target_points[vi, ui].astype(np.float64)
+    n1 = np.zeros_like(p1) if target_normals is None else target_normals[vi, ui].astype(np.float64)
     ok = (fb <= fb_max_px) & np.any(p1 != 0, axis=1) & (np.linalg.norm(p1 - p0, axis=1) <= max_motion_m)
-    p0, p1 = p0[ok], p1[ok]
+    p0, p1, n1 = p0[ok], p1[ok], n1[ok]
     if p0.shape[0] > per_camera:
         pick = np.random.default_rng(seed).choice(p0.shape[0], per_camera, replace=False)
-        p0, p1 = p0[pick], p1[pick]
-    return Matches(p0, p1)
+        p0, p1, n1 = p0[pick], p1[pick], n1[pick]
+    return Matches(p0, p1, n1 if target_normals is not None else None)

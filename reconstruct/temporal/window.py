@@ -60,7 +60,9 @@ class WindowParams(TSDFParams):
         10.0, ge=0.0, description="tracker: weight of one flow match relative to one depth residual"
     )
     flow: bool = Field(
-        True, description="optical-flow matches (OpenCV DIS, lifted with depth) in the tracking"
+        False,
+        description="optical-flow matches (OpenCV DIS, lifted with depth, tangential part only) in the tracking; "
+        "off by default: on the simulator they made frame pairs and chains worse (benchmarks/bench_temporal.py)",
     )
     flow_per_camera: int = Field(3000, ge=0, le=100000, description="flow matches kept per camera")
     reject_m: float = Field(
@@ -201,14 +203,13 @@ class WindowFusion:
                             centre.views[c],
                             nb.frame.points[k],
                             centre.frame.points[c],
+                            centre.frame.normals[c],
                             per_camera=p.flow_per_camera,
                             seed=k,
                         )
                     )
             if found:
-                matches = Matches(
-                    np.concatenate([m.source for m in found]), np.concatenate([m.target for m in found])
-                )
+                matches = Matches.concatenate(found)
         try:
             wf = track(source, centre.frame, self.track_params, matches)
         except TrackingError as e:

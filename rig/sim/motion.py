@@ -8,11 +8,17 @@ went). Every clip starts and ends in the same pose with zero velocity or is peri
 
 Left-side joints are written once and mirrored: a right-side angle has the same anatomical meaning as its
 left twin (``upperarm01.R`` abduction +40 lowers the right arm just as ``upperarm01.L`` +40 lowers the left).
+
+Clips are written for no body in particular; :class:`ClipFit` fits them to one (``rig.sim.selfcontact``): the
+upper arms hang no closer to the trunk than that body's shape allows (a heavy body holds them further out), and
+where a clip means touch (:class:`Contact`: the hands on the hips) the pose is corrected so the hands rest a few
+millimetres off that body's surface instead of sinking into it or floating.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -166,6 +172,19 @@ def _right(left: JointAngles) -> JointAngles:
     return {j[:-2] + ".R": v for j, v in left.items()}
 
 
+def _scaled(angles: JointAngles, w: float) -> JointAngles:
+    """Joint angles times ``w``."""
+    return {joint: tuple(w * a for a in value) for joint, value in angles.items()}
+
+
+def _soft_min(x: float, limit: float, width: float) -> float:
+    """``x`` below ``limit - width``, ``limit`` above ``limit + width``, a C1 quadratic between."""
+    u = x - (limit - width)
+    if u <= 0.0:
+        return x
+    return limit if u >= 2.0 * width else x - u * u / (4.0 * width)
+
+
 #: Standing relaxed: arms down at the sides with elbows slightly bent and palms toward the thighs, feet
 #: a little closer than anny's A-pose.
 STANCE: JointAngles = _both(
@@ -178,8 +197,18 @@ STANCE: JointAngles = _both(
     }
 )
 
+#: Upper-arm abduction of the stance (degrees from the A-pose): the arms hang straight down.
+STANCE_ARM_ABDUCTION_DEG = STANCE["upperarm01.L"][1]
+
 #: Added to every clip for subjects in a skirt: arms held a little out so the hands clear the cloth.
 ARMS_OFF_SKIRT: JointAngles = _both({"upperarm01.L": (0.0, -16.0, 0.0)})
+
+
+def stance_with_arms_at(abduction_deg: float) -> JointAngles:
+    """The stance with both upper arms abducted ``abduction_deg`` from the A-pose (40: hanging straight down)."""
+    extra = abduction_deg - STANCE_ARM_ABDUCTION_DEG
+    return _add(STANCE, _both({"upperarm01.L": (0.0, extra, 0.0)}))
+
 
 _ARM_RAISED_L: JointAngles = {
     "clavicle.L": (-20.0,),
@@ -194,14 +223,16 @@ _WAVE_ARM_L: JointAngles = {
     "lowerarm01.L": (40.0,),
     "lowerarm02.L": (0.0,),
 }
-#: A half squat, knees apart, arms forward for balance. Deeper hip flexion folds anny's linear-blend-skinned
-#: thighs into the belly (self-intersection) and leaves no room for a skirt in the crease.
+#: A half squat, knees apart, arms forward for balance. Deeper flexion folds anny's linear-blend-skinned
+#: thighs into the belly and calves into thighs (self-intersection: at 60 degrees of hip and 95 of knee flexion
+#: 2 to 3 % of the surface is buried in these folds, at 50 and 80 under 1 %; ``benchmarks/bench_buried.py``),
+#: and leaves no room for a skirt in the crease.
 _SQUAT: JointAngles = {
     **_both(
         {
-            "upperleg01.L": (-60.0, -22.0),
-            "lowerleg01.L": (95.0,),
-            "foot.L": (22.0, -35.0),
+            "upperleg01.L": (-50.0, -22.0),
+            "lowerleg01.L": (80.0,),
+            "foot.L": (22.0, -30.0),
             "upperarm01.L": (0.0, 40.0, -70.0),
             "lowerarm01.L": (-20.0,),
             "lowerarm02.L": (20.0,),
@@ -210,6 +241,21 @@ _SQUAT: JointAngles = {
     "spine05": (5.0, 0.0, 0.0),
     "spine03": (5.0, 0.0, 0.0),
     "neck01": (-8.0, 0.0, 0.0),
+}
+
+#: Hands on the hips, elbows out to the sides: the palms and fingers over the front of the iliac crest (for the
+#: average body; :class:`Contact` moves them onto each body's own hips).
+_HANDS_ON_HIPS_L: JointAngles = {
+    "upperarm01.L": (23.0, 9.0, 40.0),
+    "lowerarm01.L": (44.0,),
+    "lowerarm02.L": (-20.0,),
+    "wrist.L": (11.0,),
+}
+#: Arms held out to the sides, well clear of the body.
+_ARMS_OUT_L: JointAngles = {
+    "upperarm01.L": (0.0, -25.0, 0.0),
+    "lowerarm01.L": (-20.0,),
+    "lowerarm02.L": (20.0,),
 }
 
 
@@ -277,11 +323,54 @@ def _squat(s: float) -> tuple[JointAngles, float]:
     return _blend(STANCE, _SQUAT, _hold(s, 0.05, 0.95, 0.35)), 0.0
 
 
+def _on_hips(s: float) -> float:
+    """How far the hands are on the hips in ``hands_on_hips``: there from 0.25 to 0.45 of the clip."""
+    return _hold(s, 0.05, 0.65, 0.2)
+
+
+def _hands_on_hips(s: float) -> tuple[JointAngles, float]:
+    pose = _blend(STANCE, {**STANCE, **_both(_HANDS_ON_HIPS_L)}, _on_hips(s))
+    out = _hold(s, 0.7, 1.0, 0.14)  # then from the sides out and back
+    return _blend(pose, {**STANCE, **_both(_ARMS_OUT_L)}, out), 0.0
+
+
 def _a_pose(s: float) -> tuple[JointAngles, float]:
     return {}, 0.0
 
 
 AngleCurve = Callable[[float], tuple[JointAngles, float]]  # phase in [0, 1] -> (joint angles, heading rad)
+
+
+@dataclass(frozen=True, slots=True)
+class Contact:
+    """Where a clip means touch: at phase ``at`` the hands rest ``gap_mm`` off the trunk and hips.
+
+    Where a body's hips are depends on its shape, so the pose is corrected per body: a fitted amount (see
+    :class:`ClipFit`) times ``direction`` (joint angles per unit; more opens the gap), weighted over the clip by
+    ``weight`` (1 while touching, 0 away from it).
+    """
+
+    at: float
+    gap_mm: float
+    direction: JointAngles
+    weight: Callable[[float], float]
+
+
+@dataclass(frozen=True, slots=True)
+class ClipFit:
+    """The corrections that fit clips to one body (found by ``rig.sim.selfcontact.fit_clip``).
+
+    ``arm_abduction_max_deg``: the upper arms hang no lower than this abduction (degrees from the A-pose; the
+    stance's 40 is straight down), approached smoothly over the last few degrees, so they stay clear of the
+    trunk and thighs. ``contact_amount``: units of the clip's :attr:`Contact.direction` added while touching.
+    """
+
+    arm_abduction_max_deg: float = math.inf
+    contact_amount: float = 0.0
+
+
+#: Over how many degrees the arm limit of a :class:`ClipFit` is approached (C1).
+_ARM_LIMIT_WIDTH_DEG = 6.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -293,6 +382,7 @@ class MotionClip:
     loop: bool
     description: str
     curve: AngleCurve
+    contact: Contact | None = None
 
     def phase(self, t_s: float) -> float:
         """Where ``t_s`` falls in the clip, in [0, 1]: wrapped when looping, held at the ends otherwise."""
@@ -302,11 +392,33 @@ class MotionClip:
     def angles_at(self, t_s: float) -> tuple[JointAngles, float]:
         return self.curve(self.phase(t_s))
 
-    def pose_at(self, t_s: float, adjust: Mapping[str, tuple[float, ...]] | None = None) -> BodyPose:
-        """The pose at ``t_s``; ``adjust`` adds joint angles on top (e.g. :data:`ARMS_OFF_SKIRT`)."""
+    def fitted_angles_at(
+        self, t_s: float, adjust: Mapping[str, tuple[float, ...]] | None = None, fit: ClipFit | None = None
+    ) -> tuple[JointAngles, float]:
+        """Joint angles and heading at ``t_s``, with ``adjust`` added and then fitted to a body by ``fit``."""
         angles, heading = self.angles_at(t_s)
         if adjust:
             angles = _add(angles, dict(adjust))
+        if fit is None:
+            return angles, heading
+        if math.isfinite(fit.arm_abduction_max_deg):
+            angles = dict(angles)
+            for joint in ("upperarm01.L", "upperarm01.R"):
+                if joint in angles:
+                    twist, abduction, flexion = angles[joint]
+                    lowest = _soft_min(abduction, fit.arm_abduction_max_deg, _ARM_LIMIT_WIDTH_DEG)
+                    angles[joint] = (twist, lowest, flexion)
+        if self.contact is not None and fit.contact_amount:
+            weight = self.contact.weight(self.phase(t_s)) * fit.contact_amount
+            angles = _add(angles, _scaled(self.contact.direction, weight))
+        return angles, heading
+
+    def pose_at(
+        self, t_s: float, adjust: Mapping[str, tuple[float, ...]] | None = None, fit: ClipFit | None = None
+    ) -> BodyPose:
+        """The pose at ``t_s``; ``adjust`` adds joint angles on top (e.g. :data:`ARMS_OFF_SKIRT`), ``fit``
+        fits the result to a body."""
+        angles, heading = self.fitted_angles_at(t_s, adjust, fit)
         return BodyPose(joint_rotations(angles), heading_rad=heading)
 
     def with_timing(self, duration_s: float | None = None, loop: bool | None = None) -> MotionClip:
@@ -338,6 +450,19 @@ _CLIPS: dict[str, MotionClip] = {
         MotionClip("squat", 4.0, True, "half squat: bends the knees, holds, and stands up", _squat),
         MotionClip(
             "arms_raised", 4.0, True, "raises both arms overhead, holds, and lowers them", _arms_raised
+        ),
+        MotionClip(
+            "hands_on_hips",
+            6.0,
+            True,
+            "puts the hands on the hips, holds, lowers the arms to the sides, then out and back (contact)",
+            _hands_on_hips,
+            Contact(
+                at=0.35,
+                gap_mm=3.0,
+                direction=_both({"upperarm01.L": (0.0, -1.0, 0.0)}),  # raises the elbows: hands off the hips
+                weight=_on_hips,
+            ),
         ),
         MotionClip("a_pose", 1.0, True, "anny's reference A-pose, still", _a_pose),
     )

@@ -16,7 +16,9 @@ The anny subject lives here; the bring-your-own mesh subject in ``rig.sim.mesh_s
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Literal, Protocol, runtime_checkable
@@ -27,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_validator
 
 from rig.sim.body import (
     AnnyBody,
+    BodyPose,
     Phenotype,
     PosedBody,
     random_phenotype,
@@ -54,8 +57,17 @@ from rig.sim.mesh_subject import (
     resolve_mesh_files,
     texture_albedo,
 )
-from rig.sim.motion import ARMS_OFF_SKIRT, get_motion, motion_names
+from rig.sim.motion import (
+    ARMS_OFF_SKIRT,
+    ClipFit,
+    JointAngles,
+    MotionClip,
+    get_motion,
+    joint_rotations,
+    motion_names,
+)
 from rig.sim.scene import F32, I32, AlbedoFn, MeshFrame, interpolate_attribute
+from rig.sim.selfcontact import LimbParts, fit_arm_limit, fit_clip
 from rig.sim.skirt import SkirtShell
 from rig.sim.textures import (
     HAIR_COLOURS,
@@ -134,8 +146,17 @@ class AnnySubjectConfig(_Frozen):
     motion_duration_s: float | None = Field(
         None, gt=0.0, description="play the clip over this long; null: its own"
     )
+    motion_speed: float = Field(
+        1.0,
+        gt=0.0,
+        le=10.0,
+        description="play the clip this many times faster (3: a fast-motion case); multiplies world time "
+        "before the clip's phase, on top of motion_duration_s",
+    )
     loop: bool = Field(True, description="repeat the clip; otherwise hold its last pose")
-    time_offset_s: float = Field(0.0, description="clip time at world time 0, seconds")
+    time_offset_s: float = Field(
+        0.0, description="clip time at world time 0, seconds (clip time = offset + speed x world time)"
+    )
     garments: GarmentsConfig = Field(GarmentsConfig(), description="what the subject wears")
     position_m: tuple[float, float] = Field(
         (0.0, 0.0), description="floor point between the feet, world x y metres"
@@ -243,7 +264,11 @@ class LayeredAlbedo:
 
 
 class AnnySubject:
-    """A dressed anny person playing a motion clip at a place on the stage (deterministic for its seed)."""
+    """A dressed anny person playing a motion clip at a place on the stage (deterministic for its seed).
+
+    The clip is fitted to the body when the subject is built (``fit``, see ``rig.sim.selfcontact``): its arms
+    hang clear of its trunk, and a clip that touches puts the hands on this body's hips.
+    """
 
     def __init__(self, config: AnnySubjectConfig, seed: int) -> None:
         self.config = config
@@ -312,6 +337,8 @@ class AnnySubject:
                 self.skirt.rest_vertices_m.astype(np.float32),
                 build_texture(bottom_cfg, tex_seed + 4),
             )
+        #: The clip fitted to this body (see ``rig.sim.selfcontact``): arms clear of it, hands on its hips.
+        self.fit = _fitted(self, self.clip)
         self._cache = InstantCache()
         log.debug("built anny subject %s (seed %d, stature %.2f m)", self.name, seed, self.body.stature_m)
 
@@ -324,7 +351,8 @@ class AnnySubject:
         return phenotype if stature is None else with_stature(phenotype, stature)
 
     def _compute(self, t_s: float) -> tuple[PosedBody, list[MeshFrame]]:
-        pose = self.clip.pose_at(t_s + self.config.time_offset_s, self._adjust)
+        clip_t_s = self.config.time_offset_s + self.config.motion_speed * t_s
+        pose = self.clip.pose_at(clip_t_s, self._adjust, self.fit)
         posed = self.body.pose(pose, self.config.position_m, self._heading)
         dressed, lift = dress(posed, self.layers, self._normals)
         tri = self.body.triangles
@@ -344,6 +372,19 @@ class AnnySubject:
             )
         return posed, frames
 
+    def dressed_at(self, angles: JointAngles) -> tuple[F64, list[tuple[F64, I32]]]:
+        """The dressed body in joint angles (body frame, as written: no clip fit) and the outer surface of the
+        skirt over it (vertices, triangles), if it wears one."""
+        posed = self.body.pose(BodyPose(joint_rotations(angles)))
+        dressed, lift = dress(posed, self.layers, self._normals)
+        if self.skirt is None:
+            return dressed, []
+        shell = self.skirt.at(posed, dressed, lift, self.body.triangles)
+        outer = self.skirt.triangles[
+            (self.skirt.triangles < self.skirt.rings * self.skirt.segments).all(axis=1)
+        ]
+        return dressed, [(shell, outer)]
+
     def posed_body_at(self, t_s: float) -> PosedBody:
         """The posed skeleton and bare body at ``t_s`` (ground truth for joints)."""
         return self._cache.get(float(t_s), lambda: self._compute(t_s))[0]
@@ -355,6 +396,37 @@ class AnnySubject:
     def mesh_at(self, t_s: float) -> MeshFrame:
         """All of :meth:`meshes_at` merged into one mesh named after the subject."""
         return merge_frames(self.name, self.meshes_at(t_s))
+
+
+#: Fits by body: subjects rebuilt with the same body (camera workers, a test retiming a clip, every clip of a
+#: benchmark) skip the posed evaluations a fit takes. Keys: the body (phenotype, garment offsets, bottom),
+#: then the clip for a clip's contact.
+_ARM_LIMITS: dict[tuple[str, str, str], float] = {}
+_FITS: dict[tuple[str, str, str, str], ClipFit] = {}
+_FITS_LOCK = threading.Lock()
+
+
+def _fitted(subject: AnnySubject, clip: MotionClip) -> ClipFit:
+    """The subject's fit of ``clip`` (see ``rig.sim.selfcontact.fit_clip``), memoised per body and motion."""
+    bottom = subject.config.garments.bottom
+    body = (
+        subject.phenotype.model_dump_json(),
+        hashlib.sha1(subject.layers.offsets_m.tobytes()).hexdigest(),
+        bottom.model_dump_json() if bottom else "",
+    )
+    with _FITS_LOCK:
+        limit = _ARM_LIMITS.get(body)
+        fit = _FITS.get((*body, clip.name))
+    if fit is not None:
+        return fit
+    parts = LimbParts.of(subject.body, subject._regions)
+    if limit is None:
+        limit = fit_arm_limit(parts, subject.dressed_at)
+    fit = fit_clip(parts, clip, subject.dressed_at, subject._adjust, limit)
+    with _FITS_LOCK:
+        _ARM_LIMITS[body] = limit
+        _FITS[(*body, clip.name)] = fit
+    return fit
 
 
 def _fabric(

@@ -67,13 +67,14 @@ def default_metrics(rig: Rig, default_result: FusionResult) -> dict[str, Any]:
 
 def test_accuracy_against_ground_truth(default_metrics: dict[str, Any]) -> None:
     """The issue's goal: Chamfer <= 0.3 cm and F@1cm >= 0.95 against the truth's outer surface. Measured here:
-    accuracy 0.264 cm, completeness 0.314, Chamfer 0.289, F@1cm 0.972 (precision 0.989, recall 0.955); 4.3 % of
-    the truth mesh's area lies inside the subject (skinned limbs sunk into the body, the eyeballs) and is not
+    accuracy 0.284 cm, completeness 0.300, Chamfer 0.292 (with the clips' limb fit of docs/simulation.md; 0.264,
+    0.314, 0.289 before it); about 2 % of the truth mesh's area lies inside the subject (the eyeballs, skin folds at
+    joints, shoe and hair layers; 4.3 % before the fit, when skinned arms sank into the torso) and is not
     measured (reconstruct/solid.py). ~12 % of the true outer surface (top of head and shoulders, soles, inner
     limbs; bench_fusion_limits) is seen by no camera of this rig and is only closed along the carved hull
     (docs/reconstruction.md)."""
     m = default_metrics
-    assert 0.02 < m["truth_buried_share"] < 0.08
+    assert 0.01 < m["truth_buried_share"] < 0.05
     assert m["chamfer_cm"] <= 0.3  # the issue's goal
     assert m["fscore@1cm"] >= 0.95  # the issue's goal
     assert m["accuracy_cm"] < 0.3

@@ -96,6 +96,9 @@ def test_normal_equations_are_the_gradient_and_gauss_newton_hessian_of_the_energ
     qn /= np.linalg.norm(qn, axis=1, keepdims=True)
     point = np.arange(12, dtype=np.int32)
     targets = rng.normal(0, 0.05, (12, 3))
+    tnormals = rng.normal(0, 1, (12, 3))  # half the matches count only tangentially, half whole
+    tnormals /= np.linalg.norm(tnormals, axis=1, keepdims=True)
+    tnormals[::2] = 0.0
     row_ptr, cols = _pattern(5, [idx], edges)
     big = 10.0  # Huber threshold far above every residual: plain least squares
 
@@ -105,7 +108,7 @@ def test_normal_equations_are_the_gradient_and_gauss_newton_hessian_of_the_energ
         x = np.empty_like(v)
         kernels.warp_points(v, np.zeros((0, 3)), idx, w, g, R2, t2, x, x[:0])
         e = kernels.point_to_plane_energy(point, q, qn, 12, x, 1.0, big)
-        e += kernels.point_to_point_energy(x, targets, 2.0, big)
+        e += kernels.point_to_point_energy(x, targets, tnormals, 2.0, big)
         e += kernels.smoothness_energy(edges, g, R2, t2, 3.0)
         return float(e)
 
@@ -114,7 +117,7 @@ def test_normal_equations_are_the_gradient_and_gauss_newton_hessian_of_the_energ
     x = np.empty_like(v)
     kernels.warp_points(v, np.zeros((0, 3)), idx, w, g, R, t, x, x[:0])
     kernels.assemble_point_to_plane(Hb, b, row_ptr, cols, point, q, qn, 12, x, v, idx, w, g, R, 1.0, big)
-    kernels.assemble_point_to_point(Hb, b, row_ptr, cols, x, targets, v, idx, w, g, R, 2.0, big)
+    kernels.assemble_point_to_point(Hb, b, row_ptr, cols, x, targets, tnormals, v, idx, w, g, R, 2.0, big)
     kernels.assemble_smoothness(Hb, b, row_ptr, cols, edges, g, R, t, 3.0)
     eps = 1e-6
     grad = np.zeros(30)

@@ -14,7 +14,8 @@ from pydantic import ValidationError
 
 from rig.sim.body import AnnyBody, Phenotype
 from rig.sim.garments import GarmentsConfig, ShirtConfig, SkirtConfig, TrousersConfig
-from rig.sim.motion import UnknownMotionError, get_motion, motion_names
+from rig.sim.motion import ClipFit, UnknownMotionError, get_motion, motion_names
+from rig.sim.preview import merged_mesh
 from rig.sim.scene import MeshFrame, SceneObject
 from rig.sim.subject import (
     SUBJECT_CONFIG,
@@ -25,6 +26,7 @@ from rig.sim.subject import (
     MeshSubjectConfig,
     build_subject,
 )
+from rig.sim.world import World
 
 PHENOTYPE = Phenotype(gender=0.3, age=0.7, muscle=0.5, weight=0.5, height=0.35, proportions=0.3)
 
@@ -236,6 +238,68 @@ def test_clips_are_smooth_and_loop() -> None:
         velocity = np.diff(values, axis=0) / h  # degrees per second
         assert np.abs(velocity).max() < 1000.0, name  # no jumps, across the loop too
         assert np.abs(np.diff(velocity, axis=0)).max() < 15.0, name  # no kinks: velocity is continuous
+
+
+def test_fitted_clips_stay_smooth() -> None:
+    # The arm limit and the contact correction keep the curves C1: no jump or kink where the limit takes over.
+    h = 0.002
+    fit = ClipFit(arm_abduction_max_deg=25.0, contact_amount=5.0)
+    for name in ("stand", "walk_in_place", "hands_on_hips", "arms_raised"):
+        clip = get_motion(name)
+        times = np.arange(-0.2, clip.duration_s + 0.2, h)
+        values = []
+        for t in times:
+            angles, _ = clip.fitted_angles_at(float(t), None, fit)
+            values.append([a for joint in sorted(angles) for a in angles[joint]])
+        velocity = np.diff(np.array(values), axis=0) / h
+        assert np.abs(velocity).max() < 1000.0, name
+        assert np.abs(np.diff(velocity, axis=0)).max() < 15.0, name
+    angles, _ = get_motion("stand").fitted_angles_at(0.0, None, fit)
+    assert angles["upperarm01.L"][1] <= 25.0 and angles["upperarm01.R"][1] <= 25.0  # arms held off the body
+
+
+def test_motion_speed_plays_the_clip_faster(subject: AnnySubject) -> None:
+    walk = _retimed(subject, "walk_in_place")
+    fast = AnnySubject(walk.config.model_copy(update={"motion_speed": 3.0, "time_offset_s": 0.5}), walk.seed)
+    for t in (0.0, 0.1, 0.37):
+        np.testing.assert_array_equal(
+            fast.meshes_at(t)[0].vertices_m, walk.meshes_at(0.5 + 3.0 * t)[0].vertices_m
+        )
+    for bad in (0.0, -1.0, 11.0):
+        with pytest.raises(ValidationError, match="motion_speed"):
+            AnnySubjectConfig(motion_speed=bad)
+
+
+def test_true_mesh_keeps_its_vertices_from_frame_to_frame(skirted: AnnySubject, tmp_path: Path) -> None:
+    # Every true vertex is a correspondence: same count and triangles in every frame (skirt included), each
+    # vertex moved as the body moves, and the gt/ PLY keeps that order when read back.
+    t0, t1 = 0.3, 0.3 + 1.0 / 30.0
+    a, b = skirted.mesh_at(t0), skirted.mesh_at(t1)
+    assert (
+        a.vertices_m.shape == b.vertices_m.shape == (skirted.body.rest_vertices_m.shape[0] + 2 * 24 * 96, 3)
+    )
+    np.testing.assert_array_equal(a.triangles, b.triangles)
+    step = np.linalg.norm(b.vertices_m - a.vertices_m, axis=1)
+    assert np.median(step) > 0.0 and step.max() < 0.1  # under 3 m/s, marching (the hands swing fastest)
+    edges = np.concatenate([a.triangles[:, [0, 1]], a.triangles[:, [1, 2]], a.triangles[:, [2, 0]]])
+    stretch = np.linalg.norm(np.diff(b.vertices_m[edges], axis=1), axis=-1) / np.maximum(
+        np.linalg.norm(np.diff(a.vertices_m[edges], axis=1), axis=-1), 1e-9
+    )
+    assert stretch.min() > 0.8 and stretch.max() < 1.25  # neighbours stay neighbours: nothing reordered
+    world = World([], [skirted])
+    for i, t in enumerate((t0, t1)):
+        truth = world.truth_at(t)
+        o3d.io.write_triangle_mesh(tmp_path / f"subject_{i:04d}.ply", merged_mesh(truth.subject_meshes))
+        for read in (
+            o3d.io.read_triangle_mesh(str(tmp_path / f"subject_{i:04d}.ply")),
+            trimesh.load(tmp_path / f"subject_{i:04d}.ply", process=False),
+        ):
+            vertices = np.asarray(read.vertices)
+            triangles = np.asarray(
+                read.triangles if isinstance(read, o3d.geometry.TriangleMesh) else read.faces
+            )
+            np.testing.assert_array_equal(vertices, skirted.mesh_at(t).vertices_m.astype(np.float64))
+            np.testing.assert_array_equal(triangles, a.triangles)
 
 
 def test_unknown_motion_lists_the_valid_ones() -> None:
