@@ -14,6 +14,8 @@ anny subject in trousers or a skirt, clips played from the middle (``time_offset
 - ``window``: per-frame TSDF (baseline, same run) against window fusion with the tracker (radius 1 and 2) and
   with the true motion (oracle, radius 1): Chamfer, completeness, completeness@1cm and flicker (mm, fixed true
   surface points) over the same frames; ratios to per-frame.
+- ``function4d``: the shipped PIFu-RGBD model on each frame's own depth against the same model on the frame's
+  window-fused depth (method ``function4d``), same frames: Chamfer and flicker.
 - ``speed``: the same take reconstructed as a job (local executor, 2 worker processes: 2 frames in flight) by
   ``tsdf`` and ``tsdf-window``: seconds per output frame of each, and per-stage ms of the window frames.
 
@@ -279,6 +281,40 @@ def _speed(take: Path, empty: Path, root: Path) -> dict[str, Any]:
     return out
 
 
+def _function4d(take: Path, empty: Path, root: Path) -> dict[str, Any]:
+    """PIFu-RGBD on each frame's own depth against PIFu-RGBD on its window-fused depth (method function4d), the
+    same frames and shipped model: Chamfer, completeness, flicker."""
+    from reconstruct.evaluation import evaluate_job
+
+    out: dict[str, Any] = {}
+    for method in ("pifu-rgbd", "function4d"):
+        job = root / f"job-{method}"
+        shutil.rmtree(job, ignore_errors=True)
+        spec = JobSpec(
+            take=take, out=job, method=method, calib="gt", background=empty, workers=1, frames="2:5"
+        )
+        t0 = time.perf_counter()
+        m = run_job(spec)
+        wall = time.perf_counter() - t0
+        summary = evaluate_job(job, take)["summary"]
+        out[method] = {
+            "frames": len(m.frames),
+            "s_per_frame_1_worker": round(wall / len(m.frames), 2),
+            **{
+                k: round(summary[k]["mean"], 4)
+                for k in ("chamfer_cm", "accuracy_cm", "completeness_cm", "flicker_mm")
+            },
+        }
+    a, b = out["pifu-rgbd"], out["function4d"]
+    out["chamfer_ratio"] = round(b["chamfer_cm"] / a["chamfer_cm"], 3)
+    out["flicker_ratio"] = round(b["flicker_mm"] / a["flicker_mm"], 3)
+    for method in ("pifu-rgbd", "function4d"):
+        r = out[method]
+        print(f"  {method}: Chamfer {r['chamfer_cm']:.3f} cm (accuracy {r['accuracy_cm']:.3f}, completeness "
+              f"{r['completeness_cm']:.3f}), flicker {r['flicker_mm']:.2f} mm, {r['s_per_frame_1_worker']} s/frame")  # fmt: skip
+    return out
+
+
 def run() -> dict[str, Any]:
     root = Path(os.environ.get("RIGCAP_BENCH_TAKES", tempfile.mkdtemp(prefix="bench-temporal-")))
     root.mkdir(parents=True, exist_ok=True)
@@ -295,6 +331,8 @@ def run() -> dict[str, Any]:
     }
     print("speed (jobs, 2 workers):")
     result["speed"] = _speed(root / "window-walk_in_place-1x-trousers", empty, root)
+    print("Function4D input (PIFu-RGBD on window-fused depth) vs PIFu-RGBD:")
+    result["function4d"] = _function4d(root / "window-walk_in_place-1x-trousers", empty, root)
     result["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
     return result
 

@@ -63,6 +63,11 @@ METHODS: dict[str, MethodInfo] = {
         "sliding-window TSDF fusion: each frame fused with its neighbours' depth, warped into it by a non-rigid "
         "multi-view tracker (Function4D's dynamic sliding fusion)",
     ),
+    "function4d": MethodInfo(
+        "function4d",
+        "reconstruct.function4d_method",
+        "Function4D: sliding-window fused depth rendered into every camera as PIFu-RGBD's input",
+    ),
     "pifu": MethodInfo(
         "pifu",
         "reconstruct.pifu_method",

@@ -28,7 +28,7 @@ from reconstruct.methods import FrameOutput, sync_set_of
 from reconstruct.pifu.checkpoint import CheckpointError, load_checkpoint
 from reconstruct.pifu.infer import DEFAULT_REFINE_BAND, extract_surface, hull_bounds, image_rect_in_crop
 from reconstruct.pifu.model import Variant
-from reconstruct.pifu.views import ViewBuilder
+from reconstruct.pifu.views import FrameViews, ViewBuilder
 from reconstruct.tsdf_method import METHOD as TSDF_METHOD
 from reconstruct.volume import volume_from_rig_config
 
@@ -143,7 +143,7 @@ class _Runner:
         t0 = time.perf_counter()
         sync_set = sync_set_of(self.take, trigger_index)
         t1 = time.perf_counter()
-        views = self.builder.build(sync_set)
+        views, extra_timings, extra_stats = self._views(trigger_index, sync_set)
         t_views = time.perf_counter()
         rects = np.stack(
             [image_rect_in_crop(views.K[i], *self._image[cid]) for i, cid in enumerate(views.camera_ids)]
@@ -179,6 +179,7 @@ class _Runner:
         stage = stats.pop("timings_s")
         timings = {
             "read": t1 - t0,
+            **extra_timings,
             "views": t_views - t1,
             "bounds": t2 - t_views,
             **stage,
@@ -188,8 +189,15 @@ class _Runner:
         stats.update(
             cameras=views.n_views,
             bounds_m=[[round(float(x), 4) for x in b] for b in bounds],
+            **extra_stats,
         )
         return FrameOutput({"mesh": mesh_rel}, timings, stats)
+
+    def _views(
+        self, trigger_index: int, sync_set: dict[str, Any]
+    ) -> tuple[FrameViews, dict[str, float], dict[str, Any]]:
+        """The frame's network input, with extra timings and stats (Function4D's window fusion overrides it)."""
+        return self.builder.build(sync_set), {}, {}
 
 
 class PifuMethod:

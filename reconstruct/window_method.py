@@ -17,10 +17,10 @@ from typing import Any
 from capture.reader import Take
 from reconstruct.background import BackgroundModel
 from reconstruct.cameras import load_cameras
-from reconstruct.fusion import TSDFFusion
+from reconstruct.fusion import FusionResult, TSDFFusion
 from reconstruct.meshdata import write_frame_mesh
 from reconstruct.methods import FrameOutput, sync_set_of
-from reconstruct.temporal.window import Neighbour, WindowFusion, WindowParams
+from reconstruct.temporal.window import Neighbour, WindowFusion, WindowParams, WindowReport
 from reconstruct.tsdf_method import TSDFMethod
 from reconstruct.volume import volume_from_rig_config
 
@@ -51,8 +51,8 @@ class _Runner:
             self._prepared.popitem(last=False)
         return entry
 
-    def run(self, trigger_index: int) -> FrameOutput:
-        out_dir = Path(self.job.out)
+    def fuse(self, trigger_index: int) -> tuple[FusionResult, WindowReport, dict[str, float]]:
+        """Frame ``trigger_index`` fused with its window: the result, what the window did, timings (s)."""
         r = self.params.radius
         t0 = time.perf_counter()
         sync_set, centre = self._frame(trigger_index)
@@ -64,15 +64,15 @@ class _Runner:
         t1 = time.perf_counter()
         result, report = self.window.fuse(sync_set, centre, neighbours)
         t2 = time.perf_counter()
-        outputs = {"mesh": write_frame_mesh(out_dir, trigger_index, result.mesh, self.job.mesh_format)}
-        t3 = time.perf_counter()
-        timings = {
-            "read": t1 - t0,
-            **report.timings_s,
-            **result.timings_s,
-            "window": t2 - t1,
-            "write": t3 - t2,
+        return result, report, {"read": t1 - t0, **report.timings_s, **result.timings_s, "window": t2 - t1}
+
+    def run(self, trigger_index: int) -> FrameOutput:
+        result, report, timings = self.fuse(trigger_index)
+        t2 = time.perf_counter()
+        outputs = {
+            "mesh": write_frame_mesh(Path(self.job.out), trigger_index, result.mesh, self.job.mesh_format)
         }
+        timings["write"] = time.perf_counter() - t2
         return FrameOutput(outputs, timings, {**result.stats, **report.as_stats()})
 
 

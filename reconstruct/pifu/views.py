@@ -156,14 +156,31 @@ class ViewBuilder:
         """The camera's undistortion (the pinhole image the crops are cut from)."""
         return self._fusion.undistorter(camera_id)
 
-    def view(self, camera_id: str, frame: Frame) -> tuple[F32, F32, F32, F32, F32, float]:
-        """One camera's crop: rgb (3,S,S), mask (1,S,S), depth (1,S,S), K (3,3), T_cam_world (4,4), z_ref."""
+    def view(
+        self, camera_id: str, frame: Frame, fused_depth: U16 | None = None
+    ) -> tuple[F32, F32, F32, F32, F32, float]:
+        """One camera's crop: rgb (3,S,S), mask (1,S,S), depth (1,S,S), K (3,3), T_cam_world (4,4), z_ref.
+
+        ``fused_depth`` (uint16 mm on the undistorted canvas, 0 = none): depth to use instead of the frame's own
+        (Function4D: a temporally fused surface rendered into the camera), inside the frame's own silhouette:
+        the silhouette is the frame's (the shipped models rely on the sensor's silhouette: a silhouette taken
+        from the fused surface cost them 0.1 cm of Chamfer), the depth within it the fused one where the fused
+        surface is there."""
         if frame.depth_mm is None or frame.colour_bgr is None:
             raise ReconstructError(f"{camera_id}: PIFu needs colour and depth in every frame")
         undistort = self.undistorter(camera_id)
         depth: U16 = self._fusion.clean_depth(camera_id, frame.depth_mm)
         colour = undistort.colour(frame.colour_bgr)
         mask = _main_components(depth > 0)
+        if fused_depth is not None:
+            if fused_depth.shape != depth.shape:
+                raise ReconstructError(
+                    f"{camera_id}: fused depth is {fused_depth.shape[1]}x{fused_depth.shape[0]}, the camera's "
+                    f"canvas {depth.shape[1]}x{depth.shape[0]}"
+                )
+            # the frame's own silhouette stays (the network relies on it); inside it the fused depth where the
+            # fused surface is there, the frame's own depth where it is not
+            depth = np.where(fused_depth > 0, fused_depth, depth).astype(np.uint16)
         depth = np.where(mask, depth, 0).astype(np.uint16)
         cu, cv, side = _crop_box(mask)
         s = self.size / side
@@ -189,14 +206,16 @@ class ViewBuilder:
             z_ref,
         )
 
-    def build(self, sync_set: dict[str, Frame]) -> FrameViews:
-        """The views of every calibrated camera in the sync set (cameras missing from the set are skipped)."""
+    def build(self, sync_set: dict[str, Frame], fused_depth: dict[str, U16] | None = None) -> FrameViews:
+        """The views of every calibrated camera in the sync set (cameras missing from the set are skipped);
+        ``fused_depth`` replaces some cameras' depth (:meth:`view`)."""
         ids = [cid for cid in self.camera_ids if cid in sync_set]
         if not ids:
             raise ReconstructError(
                 f"sync set has no calibrated camera (in set: {sorted(sync_set)}, calibrated: {self.camera_ids})"
             )
-        parts = [self.view(cid, sync_set[cid]) for cid in ids]
+        fused = fused_depth or {}
+        parts = [self.view(cid, sync_set[cid], fused.get(cid)) for cid in ids]
         return FrameViews(
             tuple(ids),
             np.stack([p[0] for p in parts]),

@@ -105,3 +105,25 @@ def test_bad_windows_fall_back_to_per_frame_fusion_and_say_why(sim_takes: SimTak
         nb,
         result.stats,
     )
+
+
+def test_function4d_feeds_the_window_fused_depth_to_pifu_rgbd(sim_takes: SimTakes, tmp_path: Path) -> None:
+    """Method function4d: every frame fused with its tracked neighbour, that surface rendered into every camera
+    as the shipped PIFu-RGBD model's depth; a sensible mesh (the model's figures are in bench_temporal)."""
+    spec = JobSpec(
+        take=sim_takes.subject,
+        out=tmp_path / "f4d",
+        method="function4d",
+        calib="gt",
+        background=sim_takes.empty,
+        evaluate=True,
+        workers=1,
+    )
+    m = run_job(spec)
+    assert m.status == "complete", {k: r.error for k, r in m.frames.items()}
+    for t, other in ((0, 1), (1, 0)):
+        rec = m.record(t)
+        assert rec.stats["window"]["used"] == [other - t] and rec.stats["fused_depth_cameras"] == 4, rec.stats
+        assert rec.metrics is not None and rec.metrics["chamfer_cm"] < 0.6, rec.metrics
+        assert rec.timings_s["render_depth"] > 0 and rec.timings_s["window_track"] > 0
+    assert m.params["radius"] == 1 and m.params["kind"] == "function4d"
