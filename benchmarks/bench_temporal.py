@@ -8,7 +8,8 @@ anny subject in trousers or a skirt, clips played from the middle (``time_offset
 - ``tracker``: frame pairs (t-1 -> t and t+1 -> t of 3-frame takes): end-point error of the true vertices of the
   source frame warped by the tracked field against their true positions at the target frame, over all vertices
   and over the visible ones (within 1.5 cm of the source depth), with the true motion beside it (the error of
-  not moving), with and without the optical-flow term; ms per pair.
+  not moving), depth only, with the optical-flow term, and coarse to fine (a 2.5x wider graph first, 3
+  iterations); ms per pair.
 - ``chain``: 10 frames tracked one after another (the warped vertices carried from field to field) with and
   without the flow term: the end-point error after 1, 5 and 10 frames (drift).
 - ``window``: per-frame TSDF (baseline, same run) against window fusion with the tracker (radius 1 and 2) and
@@ -118,8 +119,10 @@ class _Rig:
         return Matches.concatenate(found)
 
 
-def _pair(rig: _Rig, s: int, t: int, flow: bool) -> dict[str, Any]:
+def _pair(rig: _Rig, s: int, t: int, flow: bool, coarse: bool = False) -> dict[str, Any]:
     tp = rig.params.track_params()
+    if coarse:
+        tp = tp.model_copy(update={"coarse_iterations": 3})
     source = rig.frames[s].frame.surface(tp.surfel_spacing_m)
     t0 = time.perf_counter()
     m = rig.matches(s, t) if flow else None
@@ -153,15 +156,19 @@ def _tracker(root: Path, empty: Path) -> dict[str, Any]:
             name = f"pair-{motion}-{speed:g}x-{'skirt' if skirt else 'trousers'}"
             rig = _Rig(make_take(root, name, motion, 3, offset, speed, skirt), empty)
             row: dict[str, Any] = {}
-            for flow in (False, True):
-                pairs = [_pair(rig, 0, 1, flow), _pair(rig, 2, 1, flow)]
-                key = "flow" if flow else "depth_only"
+            for key, flow, coarse in (
+                ("depth_only", False, False),
+                ("flow", True, False),
+                ("coarse", False, True),
+            ):
+                pairs = [_pair(rig, 0, 1, flow, coarse), _pair(rig, 2, 1, flow, coarse)]
                 row[key] = {k: round(float(np.mean([p[k] for p in pairs])), 2) for k in pairs[0]}
             out[name] = row
-            d, f = row["depth_only"], row["flow"]
+            d, f, c = row["depth_only"], row["flow"], row["coarse"]
             print(f"  {name}: true motion {d['true_motion_mm']:.1f} mm; end-point error {d['epe_mm']:.2f} "
                   f"(visible {d['epe_visible_mm']:.2f}) depth only, {f['epe_mm']:.2f} ({f['epe_visible_mm']:.2f}) "
-                  f"with flow; {f['track_ms']:.0f} + {f['flow_ms']:.0f} ms")  # fmt: skip
+                  f"with flow, {c['epe_mm']:.2f} ({c['epe_visible_mm']:.2f}) coarse to fine; "
+                  f"{d['track_ms']:.0f} / {c['track_ms']:.0f} ms, flow {f['flow_ms']:.0f} ms")  # fmt: skip
     return out
 
 

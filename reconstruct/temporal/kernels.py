@@ -534,3 +534,56 @@ def node_residuals(
         if support[k] > 0.0:
             out[k] = acc[k] / support[k]
     return out, support
+
+
+@nb.njit(cache=True, nogil=True)
+def point_normal_maps(z: F32, k: F64, R: F64, t: F64, edge_jump_rel: float, out_p: F32, out_n: F32) -> None:
+    """World points and unit normals (H, W, 3) of a depth map ``z`` (metres, 0 = none) of a pinhole camera
+    (``k`` = fx, fy, cx, cy; camera -> world ``R``, ``t``). Normals from central differences of the
+    back-projected points, turned towards the camera; zero where a 4-neighbour has no depth or differs by more
+    than ``edge_jump_rel`` of the depth (a depth edge), and at the image border (points there too)."""
+    h, w = z.shape
+    fx, fy, cx, cy = k[0], k[1], k[2], k[3]
+    for v in range(h):
+        for u in range(w):
+            for c in range(3):
+                out_p[v, u, c] = 0.0
+                out_n[v, u, c] = 0.0
+    for v in range(1, h - 1):
+        for u in range(1, w - 1):
+            zc = z[v, u]
+            if zc <= 0.0:
+                continue
+            lim = edge_jump_rel * zc
+            zl = z[v, u - 1]
+            zr = z[v, u + 1]
+            zu = z[v - 1, u]
+            zd = z[v + 1, u]
+            if zl <= 0.0 or zr <= 0.0 or zu <= 0.0 or zd <= 0.0:
+                continue
+            if abs(zl - zc) > lim or abs(zr - zc) > lim or abs(zu - zc) > lim or abs(zd - zc) > lim:
+                continue
+            # du = p(u+1) - p(u-1), dv = p(v+1) - p(v-1), in the camera frame
+            du0 = (u + 1 - cx) / fx * zr - (u - 1 - cx) / fx * zl
+            du1 = (v - cy) / fy * (zr - zl)
+            du2 = zr - zl
+            dv0 = (u - cx) / fx * (zd - zu)
+            dv1 = (v + 1 - cy) / fy * zd - (v - 1 - cy) / fy * zu
+            dv2 = zd - zu
+            n0 = du1 * dv2 - du2 * dv1
+            n1 = du2 * dv0 - du0 * dv2
+            n2 = du0 * dv1 - du1 * dv0
+            norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            if norm <= 0.0:
+                continue
+            p0 = (u - cx) / fx * zc
+            p1 = (v - cy) / fy * zc
+            p2 = zc
+            if n0 * p0 + n1 * p1 + n2 * p2 > 0.0:  # towards the camera (at the origin)
+                norm = -norm
+            n0 /= norm
+            n1 /= norm
+            n2 /= norm
+            for c in range(3):
+                out_p[v, u, c] = R[c, 0] * p0 + R[c, 1] * p1 + R[c, 2] * p2 + t[c]
+                out_n[v, u, c] = R[c, 0] * n0 + R[c, 1] * n1 + R[c, 2] * n2

@@ -61,6 +61,12 @@ class TrackParams(BaseModel):
         0.12, gt=0.0, le=1.0, description="association distance gate of the rigid pre-alignment, metres"
     )
     iterations: int = Field(6, ge=0, le=50, description="Gauss-Newton iterations of the non-rigid solve")
+    coarse_factor: float = Field(
+        2.5, ge=1.0, le=10.0, description="coarse-to-fine: a first graph this many times wider, gated as wide"
+    )
+    coarse_iterations: int = Field(
+        0, ge=0, le=50, description="Gauss-Newton iterations of the coarse graph (0: no coarse stage)"
+    )
     pcg_iterations: int = Field(60, ge=1, le=500, description="conjugate-gradient iterations per step")
     max_distance_m: float = Field(
         0.05, gt=0.0, le=0.5, description="association gate: target point within this of the warped point"
@@ -109,6 +115,7 @@ class TargetFrame:
         if not views:
             raise TrackingError("the target frame has no camera with depth")
         self.views = views
+        self._surfaces: dict[float, Surface] = {}
         h = max(v.depth_m.shape[0] for v in views)
         w = max(v.depth_m.shape[1] for v in views)
         C = len(views)
@@ -144,11 +151,17 @@ class TargetFrame:
             self.centres[c] = v.T_world_cam[:3, 3]
 
     def surface(self, spacing_m: float) -> Surface:
-        """The frame's depth as surfels: every camera's points and normals averaged per ``spacing_m`` voxel."""
+        """The frame's depth as surfels: every camera's points and normals averaged per ``spacing_m`` voxel
+        (computed once per spacing: a frame is the source of two trackings in a window)."""
+        hit = self._surfaces.get(spacing_m)
+        if hit is not None:
+            return hit
         valid = np.any(self.normals != 0, axis=-1)
-        return voxel_surfels(
+        surface = voxel_surfels(
             self.points[valid].astype(np.float64), self.normals[valid].astype(np.float64), spacing_m
         )
+        self._surfaces[spacing_m] = surface
+        return surface
 
 
 _K3 = np.ones((3, 3), np.uint8)
@@ -156,6 +169,27 @@ _K5 = np.ones((5, 5), np.uint8)
 
 
 def point_normal_maps(view: DepthView, edge_jump_rel: float = 0.03) -> tuple[F32, F32]:
+    """World points and unit normals (H, W, 3) of a depth view; zero where there is no depth or no normal
+    (an image border, a depth edge: a neighbour's depth differs by more than ``edge_jump_rel`` of it). Normals
+    from central differences of the back-projected points, turned towards the camera (compiled:
+    :func:`kernels.point_normal_maps`; :func:`point_normal_maps_numpy` is the same in NumPy)."""
+    h, w = view.depth_m.shape
+    P = np.empty((h, w, 3), np.float32)
+    N = np.empty((h, w, 3), np.float32)
+    K = view.K
+    kernels.point_normal_maps(
+        np.ascontiguousarray(view.depth_m, np.float32),
+        np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64),
+        np.ascontiguousarray(view.T_world_cam[:3, :3], np.float64),
+        np.ascontiguousarray(view.T_world_cam[:3, 3], np.float64),
+        float(edge_jump_rel),
+        P,
+        N,
+    )
+    return P, N
+
+
+def point_normal_maps_numpy(view: DepthView, edge_jump_rel: float = 0.03) -> tuple[F32, F32]:
     """World points and unit normals (H, W, 3) of a depth view; zero where there is no depth or no normal
     (an image border, a depth edge: a neighbour's depth differs by more than ``edge_jump_rel`` of it). Normals
     from central differences of the back-projected points, turned towards the camera."""
@@ -193,20 +227,28 @@ def point_normal_maps(view: DepthView, edge_jump_rel: float = 0.03) -> tuple[F32
     return P, N
 
 
+def _sums(groups: npt.NDArray[np.intp], values: F64, n: int) -> F64:
+    """Per group (0..n-1) the sum of its rows of ``values`` (P, 3)."""
+    return np.stack([np.bincount(groups, weights=values[:, i], minlength=n) for i in range(3)], axis=1)
+
+
+def _voxel_keys(points: F64, spacing_m: float) -> npt.NDArray[np.int64]:
+    """One int64 per point naming its voxel of ``spacing_m`` (21 bits per axis: +-1 million voxels)."""
+    k = np.floor(points / spacing_m).astype(np.int64) + (1 << 20)
+    out: npt.NDArray[np.int64] = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+    return out
+
+
 def voxel_surfels(points: F64, normals: F64, spacing_m: float) -> Surface:
     """Points and normals averaged per voxel of ``spacing_m`` (normals renormalised; voxels whose normals
     cancel are dropped)."""
     if points.shape[0] == 0:
         return Surface(np.zeros((0, 3)), np.zeros((0, 3)))
-    keys = np.floor(points / spacing_m).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(_voxel_keys(points, spacing_m), return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     n = counts.shape[0]
-    p = np.zeros((n, 3))
-    nn = np.zeros((n, 3))
-    np.add.at(p, inverse, points)
-    np.add.at(nn, inverse, normals)
-    p /= counts[:, None]
+    p = _sums(inverse, points, n) / counts[:, None]
+    nn = _sums(inverse, normals, n)
     norm = np.linalg.norm(nn, axis=1)
     keep = norm > 0.5 * counts  # normals that mostly agree
     return Surface(p[keep], nn[keep] / norm[keep, None])
@@ -230,12 +272,10 @@ class DeformationGraph:
         node's ``k`` nearest nodes."""
         if len(surface) == 0:
             raise TrackingError("the source surface is empty: nothing to track")
-        keys = np.floor(surface.points / spacing_m).astype(np.int64)
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        keys = _voxel_keys(surface.points, spacing_m)
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
         inverse = inverse.ravel()
-        mean = np.zeros((counts.shape[0], 3))
-        np.add.at(mean, inverse, surface.points)
-        mean /= counts[:, None]
+        mean = _sums(inverse, surface.points, counts.shape[0]) / counts[:, None]
         _, nearest = cKDTree(surface.points).query(mean, k=1)
         nodes = surface.points[np.unique(nearest)]
         kk = min(k, nodes.shape[0] - 1)
@@ -543,6 +583,20 @@ def track(
     Rn = np.broadcast_to(R[0], (N, 3, 3)).copy()
     # node k: R (g_k - c) + c + t_rigid = g_k + t_k
     tn = (graph.nodes - centre) @ R[0].T + centre + t[0] - graph.nodes
+    if p.coarse_iterations and p.coarse_factor > 1.0:
+        # coarse to fine: a graph of wider spacing, gated wider, follows what moved beyond the fine gate first;
+        # the fine nodes start where it moved them (rotation of the nearest coarse node)
+        coarse = DeformationGraph.sample(source, p.node_spacing_m * p.coarse_factor, p.graph_k, p.anchors)
+        Nc = coarse.nodes.shape[0]
+        Rc = np.broadcast_to(R[0], (Nc, 3, 3)).copy()
+        tc = (coarse.nodes - centre) @ R[0].T + centre + t[0] - coarse.nodes
+        cp = _Problem(coarse, source, target, matches, p)
+        Rc, tc, _ = cp.solve(Rc, tc, p.coarse_iterations, p.coarse_factor * p.max_distance_m, True, log)
+        cfield = WarpField(coarse, Rc, tc, np.zeros(Nc), np.zeros(Nc), T_rigid)
+        moved, _, _ = cfield.warp(graph.nodes)
+        tn = moved - graph.nodes
+        _, nearest = cKDTree(coarse.nodes).query(graph.nodes)
+        Rn = Rc[np.asarray(nearest)].copy()
     t_graph = time.perf_counter()
     count = 0
     if p.iterations:

@@ -108,3 +108,28 @@ def test_pifu_job_on_ray_matches_the_local_executor(
     assert (tmp_path / "ray" / b.outputs["mesh"]).read_bytes() == (
         tmp_path / "local" / a.outputs["mesh"]
     ).read_bytes()
+
+
+def test_window_job_on_ray_matches_the_local_executor(
+    ray_address: str, sim_takes: SimTakes, tmp_path: Path
+) -> None:
+    """Sliding-window fusion in Ray workers: each frame reads its neighbour from the shared take and tracks it
+    there; the mesh equals the local executor's byte for byte (the tracker is deterministic)."""
+    from reconstruct.jobs import JobSpec, run_job
+
+    common = {
+        "take": sim_takes.subject,
+        "method": "tsdf-window",
+        "frames": "0:1",
+        "calib": "gt",
+        "background": sim_takes.empty,
+    }
+    local = run_job(JobSpec(out=tmp_path / "local", workers=1, **common))  # type: ignore[arg-type]
+    ray = run_job(JobSpec(out=tmp_path / "ray", executor="ray", ray_address=ray_address, **common))  # type: ignore[arg-type]
+    assert local.status == ray.status == "complete"
+    a, b = local.frames["0"], ray.frames["0"]
+    assert b.worker and not b.worker.endswith(f":{os.getpid()}")
+    assert b.stats["window"]["used"] == [1] == a.stats["window"]["used"]
+    assert (tmp_path / "ray" / b.outputs["mesh"]).read_bytes() == (
+        tmp_path / "local" / a.outputs["mesh"]
+    ).read_bytes()

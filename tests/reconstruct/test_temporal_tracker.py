@@ -232,3 +232,16 @@ def test_bad_input_is_a_tracking_error() -> None:
         TargetFrame([])
     with pytest.raises(TrackingError, match="empty"):
         DeformationGraph.sample(Surface(np.zeros((0, 3)), np.zeros((0, 3))), 0.05, 8, 4)
+
+
+def test_compiled_point_and_normal_maps_equal_the_numpy_ones() -> None:
+    from reconstruct.temporal.tracker import point_normal_maps, point_normal_maps_numpy
+
+    v0, f = _blob()
+    for view in _views(v0, f, 0.002, 5):
+        P1, N1 = point_normal_maps(view)
+        P2, N2 = point_normal_maps_numpy(view)
+        assert np.any(N1 != 0)
+        np.testing.assert_array_equal(np.any(N1 != 0, axis=-1), np.any(N2 != 0, axis=-1))
+        np.testing.assert_allclose(P1, P2, atol=1e-5)
+        np.testing.assert_allclose(N1, N2, atol=1e-5)
