@@ -96,7 +96,7 @@ def test_a_failing_frame_is_recorded_and_the_job_goes_on(sim_takes: SimTakes, tm
 
 
 def test_unknown_method_lists_the_known_ones(sim_takes: SimTakes, tmp_path: Path) -> None:
-    with pytest.raises(JobError, match="choose one of pifu, pifu-rgbd, tsdf"):
+    with pytest.raises(JobError, match="choose one of function4d, pifu, pifu-rgbd, tsdf, tsdf-window"):
         run_job(JobSpec(take=sim_takes.subject, out=tmp_path, method="nerf"))
 
 

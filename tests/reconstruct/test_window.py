@@ -22,26 +22,29 @@ from .conftest import SimTakes
 
 
 @pytest.fixture(scope="module")
-def window_job(sim_takes: SimTakes, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("window-job")
-    spec = JobSpec(
-        take=sim_takes.subject,
-        out=out,
-        method="tsdf-window",
-        calib="gt",
-        background=sim_takes.empty,
-        evaluate=True,
-        workers=2,
-    )
-    assert run_job(spec).status == "complete"
-    return out
+def window_jobs(sim_takes: SimTakes, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A tsdf-window job and a per-frame tsdf job of the shared take (their own folders: the session's shared
+    job folder is rerun by other tests)."""
+    root = tmp_path_factory.mktemp("window-jobs")
+    for method in ("tsdf-window", "tsdf"):
+        spec = JobSpec(
+            take=sim_takes.subject,
+            out=root / method,
+            method=method,
+            calib="gt",
+            background=sim_takes.empty,
+            evaluate=True,
+            workers=2,
+        )
+        assert run_job(spec).status == "complete"
+    return root / "tsdf-window", root / "tsdf"
 
 
 def test_window_frames_fuse_their_tracked_neighbour_and_beat_per_frame_fusion(
-    window_job: Path, job_dir: Path
+    window_jobs: tuple[Path, Path],
 ) -> None:
-    window = read_job_manifest(window_job)
-    per_frame = read_job_manifest(job_dir)  # tsdf on the same take, frames and calibration
+    window = read_job_manifest(window_jobs[0])
+    per_frame = read_job_manifest(window_jobs[1])  # tsdf on the same take, frames and calibration
     for t, other in ((0, 1), (1, 0)):
         rec = window.record(t)
         assert rec.status == "done"

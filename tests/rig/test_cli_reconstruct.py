@@ -155,7 +155,7 @@ def test_second_run_from_a_spec_file_has_nothing_to_do(job: Path, takes: SimTake
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--method", "nerf"], "choose one of pifu, pifu-rgbd, tsdf"),
+        (["--method", "nerf"], "choose one of function4d, pifu, pifu-rgbd, tsdf, tsdf-window"),
         (["--frames", "5:3"], "B must be greater than A"),
         (["--param", "voxel_size_m=-1"], "voxel_size_m"),
         (["--preset", "no-such-preset"], "configs/reconstruct"),
