@@ -17,16 +17,22 @@ from reconstruct.volume import volume_from_rig_config
 BACKGROUND_FILE = "background.npz"
 
 
+def job_fusion(job: Any, params: TSDFParams, context: dict[str, Any]) -> tuple[Take, TSDFFusion]:
+    """A job's take and the fusion of its rig: the job's cameras, the capture volume of the take's rig config,
+    the background model :meth:`TSDFMethod.prepare` wrote (if any)."""
+    take = Take.open(job.take)
+    cams = load_cameras(take, job.calib)
+    bg_name = context.get("background")
+    background = BackgroundModel.load(Path(job.out) / bg_name) if bg_name else None
+    volume = volume_from_rig_config(take.manifest.rig_config, [c.T_world_cam[:3, 3] for c in cams])
+    return take, TSDFFusion(cams, params, volume, background)
+
+
 class _Runner:
     def __init__(self, job: Any, params: dict[str, Any], context: dict[str, Any]) -> None:
         self.job = job
-        self.take = Take.open(job.take)
-        cams = load_cameras(self.take, job.calib)
         p = TSDFParams.model_validate(params)
-        bg_name = context.get("background")
-        background = BackgroundModel.load(Path(job.out) / bg_name) if bg_name else None
-        volume = volume_from_rig_config(self.take.manifest.rig_config, [c.T_world_cam[:3, 3] for c in cams])
-        self.fusion = TSDFFusion(cams, p, volume, background)
+        self.take, self.fusion = job_fusion(job, p, context)
         self.params = p
 
     def run(self, trigger_index: int) -> FrameOutput:

@@ -14,27 +14,19 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
-from capture.reader import Take
-from reconstruct.background import BackgroundModel
-from reconstruct.cameras import load_cameras
-from reconstruct.fusion import FusionResult, TSDFFusion
+from reconstruct.fusion import FusionResult
 from reconstruct.meshdata import write_frame_mesh
 from reconstruct.methods import FrameOutput, sync_set_of
 from reconstruct.temporal.window import Neighbour, WindowFusion, WindowParams, WindowReport
-from reconstruct.tsdf_method import TSDFMethod
-from reconstruct.volume import volume_from_rig_config
+from reconstruct.tsdf_method import TSDFMethod, job_fusion
 
 
 class _Runner:
     def __init__(self, job: Any, params: dict[str, Any], context: dict[str, Any]) -> None:
         self.job = job
-        self.take = Take.open(job.take)
-        cams = load_cameras(self.take, job.calib)
         p = WindowParams.model_validate(params)
-        bg_name = context.get("background")
-        background = BackgroundModel.load(Path(job.out) / bg_name) if bg_name else None
-        volume = volume_from_rig_config(self.take.manifest.rig_config, [c.T_world_cam[:3, 3] for c in cams])
-        self.window = WindowFusion(TSDFFusion(cams, p, volume, background), p)
+        self.take, fusion = job_fusion(job, p, context)
+        self.window = WindowFusion(fusion, p)
         self.params = p
         self.triggers = set(self.take.trigger_indices())
         self._prepared: OrderedDict[int, tuple[dict[str, Any], Neighbour]] = OrderedDict()

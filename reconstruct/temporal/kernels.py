@@ -23,6 +23,19 @@ I32 = npt.NDArray[np.int32]
 I64 = npt.NDArray[np.int64]
 
 
+@nb.njit(inline="always")
+def _rotated_offset(R: F64, g: F64, k: int, v: F64, s: int) -> tuple[float, float, float]:
+    """``R_k (v_s - g_k)``: point s's offset from node k, turned by the node's rotation."""
+    d0 = v[s, 0] - g[k, 0]
+    d1 = v[s, 1] - g[k, 1]
+    d2 = v[s, 2] - g[k, 2]
+    return (
+        R[k, 0, 0] * d0 + R[k, 0, 1] * d1 + R[k, 0, 2] * d2,
+        R[k, 1, 0] * d0 + R[k, 1, 1] * d1 + R[k, 1, 2] * d2,
+        R[k, 2, 0] * d0 + R[k, 2, 1] * d1 + R[k, 2, 2] * d2,
+    )
+
+
 @nb.njit(cache=True, nogil=True)
 def warp_points(
     v: F64, n: F64, anchors: I32, weights: F64, g: F64, R: F64, t: F64, out_x: F64, out_n: F64
@@ -197,14 +210,8 @@ def assemble_point_to_plane(
         wr = weight * _huber(r, delta)
         energy += wr * r * r
         for a in range(K):
-            kk = anchors[s, a]
             w = weights[s, a]
-            d0 = v[s, 0] - g[kk, 0]
-            d1 = v[s, 1] - g[kk, 1]
-            d2 = v[s, 2] - g[kk, 2]
-            b0 = R[kk, 0, 0] * d0 + R[kk, 0, 1] * d1 + R[kk, 0, 2] * d2
-            b1 = R[kk, 1, 0] * d0 + R[kk, 1, 1] * d1 + R[kk, 1, 2] * d2
-            b2 = R[kk, 2, 0] * d0 + R[kk, 2, 1] * d1 + R[kk, 2, 2] * d2
+            b0, b1, b2 = _rotated_offset(R, g, anchors[s, a], v, s)
             # d r / d omega = w (b x qn), d r / d tau = w qn
             J[a, 0] = w * (b1 * qn[m, 2] - b2 * qn[m, 1])
             J[a, 1] = w * (b2 * qn[m, 0] - b0 * qn[m, 2])
@@ -279,14 +286,8 @@ def assemble_point_to_point(
         wr = weight * _huber(norm, delta)
         energy += wr * norm * norm
         for a in range(K):
-            kk = anchors[s, a]
             w = weights[s, a]
-            d0 = v[s, 0] - g[kk, 0]
-            d1 = v[s, 1] - g[kk, 1]
-            d2 = v[s, 2] - g[kk, 2]
-            c0 = R[kk, 0, 0] * d0 + R[kk, 0, 1] * d1 + R[kk, 0, 2] * d2
-            c1 = R[kk, 1, 0] * d0 + R[kk, 1, 1] * d1 + R[kk, 1, 2] * d2
-            c2 = R[kk, 2, 0] * d0 + R[kk, 2, 1] * d1 + R[kk, 2, 2] * d2
+            c0, c1, c2 = _rotated_offset(R, g, anchors[s, a], v, s)
             # d e / d omega = -w [c]x, d e / d tau = w I
             J[a, 0, 0] = 0.0
             J[a, 0, 1] = w * c2
