@@ -98,9 +98,14 @@ def _check_live_tile(page: Any, cam: str) -> None:
     # a live preview: the image shown in the tile changes (the simulated clip moves)
     _until(f"{cam} first preview", lambda: previews() >= 1)
     img = page.locator(f"{tile} .preview-img")
-    first = img.screenshot()
-    size = img.evaluate("i => [i.naturalWidth, i.naturalHeight]")
+    # the tile counts a preview when it sets the image's source; decoding follows (a loaded machine: later)
+    size = _until(
+        f"{cam} first preview decoded",
+        lambda: (wh := img.evaluate("i => [i.naturalWidth, i.naturalHeight]"))[0] > 0 and wh,
+        timeout=30,
+    )
     assert size[0] >= 320 and size[1] >= 200, size  # a real decoded JPEG from the daemon
+    first = img.screenshot()
     _until(f"{cam} preview changes", lambda: img.screenshot() != first, timeout=30)
     count = previews()
     _until(f"{cam} keeps polling", lambda: previews() > count)

@@ -197,7 +197,12 @@ def _session(page: Any, api: Any, tmp_path: Path) -> None:
     for cam in ("cam0", "cam1"):
         tile = f".wz-tile[data-camera={cam}]"
         _until(f"{cam} detection preview", partial(_previews, page, tile))
-        width = page.eval_on_selector(f"{tile} .wz-preview-img", "i => i.naturalWidth")
+        # the tile counts a preview when it sets the image's source; decoding follows (a loaded machine: later)
+        width = _until(
+            f"{cam} detection preview decoded",
+            lambda tile=tile: page.eval_on_selector(f"{tile} .wz-preview-img", "i => i.naturalWidth"),
+            timeout=30,
+        )
         assert width == 480  # the daemon's detection preview (corners drawn on it), decoded
     _until("views kept", lambda: int(page.inner_text("[data-field=accepted]")) > 0, timeout=60)
     _until(
