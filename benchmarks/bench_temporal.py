@@ -43,8 +43,8 @@ from reconstruct.fusion import TSDFFusion
 from reconstruct.jobs import JobSpec, run_job
 from reconstruct.meshdata import MeshData, read_mesh
 from reconstruct.metrics import evaluate
-from reconstruct.temporal.tracker import Matches, flow_matches, track
-from reconstruct.temporal.window import Neighbour, WindowFusion, WindowParams
+from reconstruct.temporal.tracker import Matches, track
+from reconstruct.temporal.window import Neighbour, WindowFusion, WindowParams, window_matches
 from reconstruct.temporal_metrics import FlickerMeter, end_point_error
 from reconstruct.volume import volume_from_rig_config
 
@@ -103,20 +103,8 @@ class _Rig:
         self.frames = {t: with_colour.prepare(self.sets[t]) for t in self.triggers}
         self.truth = {t: read_mesh(gt_mesh_path(take_path, t)) for t in self.triggers}
 
-    def matches(self, s: int, t: int) -> Matches:
-        a, b = self.frames[s], self.frames[t]
-        found = [
-            flow_matches(
-                va,
-                vb,
-                a.frame.points[k],
-                b.frame.points[k],
-                b.frame.normals[k],
-                per_camera=self.params.flow_per_camera,
-            )
-            for k, (va, vb) in enumerate(zip(a.views, b.views, strict=True))
-        ]
-        return Matches.concatenate(found)
+    def matches(self, s: int, t: int) -> Matches | None:
+        return window_matches(self.frames[s], self.frames[t], self.params.flow_per_camera)
 
 
 def _pair(rig: _Rig, s: int, t: int, flow: bool, coarse: bool = False) -> dict[str, Any]:

@@ -216,12 +216,15 @@ def _reconstruct(
         "the truth"
     )
     t0 = time.perf_counter()
-    manifest = run_job(JobSpec(take=take, out=job_dir, method=method, calib=calib, evaluate=True))
+    # fusion is measured after the job, over all its frames at once (that adds the flicker of consecutive
+    # frames); the other methods' frames are measured in the job's workers
+    temporal = method.startswith("tsdf")
+    manifest = run_job(JobSpec(take=take, out=job_dir, method=method, calib=calib, evaluate=not temporal))
     summary = (manifest.evaluation or {}).get("summary", {})
-    if method.startswith("tsdf") and len(manifest.frames) > 1:
+    if temporal and manifest.summary.get("done"):
         from reconstruct.evaluation import evaluate_job
 
-        summary = evaluate_job(job_dir, take)["summary"]  # adds the flicker over consecutive frames
+        summary = evaluate_job(job_dir, take)["summary"]
 
     def mean(key: str) -> float | None:
         v = summary.get(key)

@@ -464,8 +464,11 @@ class _Problem:
         )
         return count
 
-    def energy(self, R: F64, t: F64, count: int, smooth: bool) -> float:
-        self.warp(R, t)
+    def energy(self, R: F64, t: F64, count: int, smooth: bool, warped: bool = False) -> float:
+        """The robust energy of the ``count`` fixed correspondences at (R, t); ``warped``: the points are
+        already warped to (R, t)."""
+        if not warped:
+            self.warp(R, t)
         p = self.p
         e: float = kernels.point_to_plane_energy(
             self.a_point, self.a_q, self.a_qn, count, self.x, 1.0, p.huber_m
@@ -491,7 +494,7 @@ class _Problem:
             t0 = time.perf_counter()
             self.warp(R, t)
             count = self.associate(max_distance)
-            e = self.energy(R, t, count, smooth)  # (also warps to R, t again)
+            e = self.energy(R, t, count, smooth, warped=True)
             t1 = time.perf_counter()
             H = np.zeros((nblocks, 6, 6))
             b = np.zeros((N, 6))

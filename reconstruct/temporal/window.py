@@ -152,11 +152,10 @@ class WindowFusion:
             if warper is None:
                 continue
             kept = total = 0
-            for view in nb.views:
-                c = self._camera_index(centre, view.camera_id)
+            for k, view in enumerate(nb.views):
+                c = _camera_index(centre, view.camera_id)
                 if c is None:
                     continue
-                k = nb.frame.views.index(view)
                 valid = np.any(nb.frame.normals[k] != 0, axis=-1)
                 h, w = view.depth_m.shape
                 valid = valid[:h, :w]
@@ -181,35 +180,12 @@ class WindowFusion:
         report.timings_s = {"track": t_track, "warp": t_warp, "fuse": time.perf_counter() - t2}
         return result, report
 
-    @staticmethod
-    def _camera_index(frame: Neighbour, camera_id: str) -> int | None:
-        for i, v in enumerate(frame.views):
-            if v.camera_id == camera_id:
-                return i
-        return None
-
     def _track(self, nb: Neighbour, centre: Neighbour, entry: dict[str, Any]) -> Warper | None:
         p = self.params
         source = nb.frame.surface(self.track_params.surfel_spacing_m)
         matches = None
         if p.flow and p.flow_per_camera > 0:
-            found = []
-            for k, view in enumerate(nb.views):
-                c = self._camera_index(centre, view.camera_id)
-                if c is not None:
-                    found.append(
-                        flow_matches(
-                            view,
-                            centre.views[c],
-                            nb.frame.points[k],
-                            centre.frame.points[c],
-                            centre.frame.normals[c],
-                            per_camera=p.flow_per_camera,
-                            seed=k,
-                        )
-                    )
-            if found:
-                matches = Matches.concatenate(found)
+            matches = window_matches(nb, centre, p.flow_per_camera)
         try:
             wf = track(source, centre.frame, self.track_params, matches)
         except TrackingError as e:
@@ -244,6 +220,7 @@ class WindowFusion:
         p = self.params
         frame = centre.frame
         keep = conf >= p.min_confidence
+        own: tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], F64] | None = None
         for k in range(len(centre.views)):
             u, v, z, inside = _project(frame, k, x)
             # in space camera k of frame t surely sees empty (background beyond, or outside the volume)
@@ -253,18 +230,47 @@ class WindowFusion:
                 d = np.where(inside, frame.depth[k, v, u], np.float32(0.0))
                 keep &= inside & (z > 0.05)
                 keep &= (d <= 0) | (np.abs(z - d) <= p.reject_m)
+                own = (u, v, z)
             else:
                 # another camera of t sees a surface behind the sample (all around it): it is in free space
                 d = np.where(inside, frame.depth_min[k, v, u], np.float32(0.0))
                 keep &= ~((d > 0) & (z < d - p.reject_m))
-        view = centre.views[c]
-        h, w = view.depth_m.shape
-        u, v, z, _ = _project(frame, c, x[keep])
+        assert own is not None  # c is one of the centre's cameras
+        h, w = centre.views[c].depth_m.shape
+        u, v, z = own[0][keep], own[1][keep], own[2][keep]
         mm = np.round(z * 1000.0).astype(np.int64)
         out = np.full(h * w, np.iinfo(np.int64).max, np.int64)
         np.minimum.at(out, v * w + u, mm)
         depth = np.where(out == np.iinfo(np.int64).max, 0, np.clip(out, 0, 65535)).astype(np.uint16)
         return depth.reshape(h, w), int(keep.sum())
+
+
+def _camera_index(frame: Neighbour, camera_id: str) -> int | None:
+    for i, v in enumerate(frame.views):
+        if v.camera_id == camera_id:
+            return i
+    return None
+
+
+def window_matches(source: Neighbour, target: Neighbour, per_camera: int) -> Matches | None:
+    """Optical-flow matches (:func:`flow_matches`) from every camera of ``source`` that ``target`` has too,
+    lifted with both frames' depth and carrying the target's normals; None if no camera is shared."""
+    found = []
+    for k, view in enumerate(source.views):
+        c = _camera_index(target, view.camera_id)
+        if c is not None:
+            found.append(
+                flow_matches(
+                    view,
+                    target.views[c],
+                    source.frame.points[k],
+                    target.frame.points[c],
+                    target.frame.normals[c],
+                    per_camera=per_camera,
+                    seed=k,
+                )
+            )
+    return Matches.concatenate(found) if found else None
 
 
 def _project(
