@@ -35,7 +35,7 @@ import open3d as o3d
 
 from reconstruct.errors import ReconstructError
 from reconstruct.meshdata import MeshData, tensor
-from reconstruct.solid import outer_surface
+from reconstruct.solid import buried_triangles, outer_surface
 
 F64 = npt.NDArray[np.float64]
 
@@ -101,27 +101,33 @@ class SurfaceQuery:
         return offset, r["primitive_normals"].numpy().astype(np.float64)
 
 
-_OUTER_CACHE: OrderedDict[bytes, tuple[MeshData, float]] = OrderedDict()
-_OUTER_CACHE_SIZE = 4
+_BURIED_CACHE: OrderedDict[bytes, npt.NDArray[np.bool_]] = OrderedDict()
+_BURIED_CACHE_SIZE = 4
 
 
-def _outer_surface_cached(truth: MeshData) -> tuple[MeshData, float]:
-    """:func:`outer_surface` of a canonical truth mesh, remembered for the last few truths (keyed by a digest of
-    its arrays): benchmarks and tests score many reconstructions against one truth, and the occupancy queries
-    cost more than the scoring."""
+def buried_triangles_cached(truth: MeshData) -> npt.NDArray[np.bool_]:
+    """:func:`reconstruct.solid.buried_triangles` of a truth mesh, remembered for the last few truths (keyed by
+    a digest of its arrays): benchmarks and tests score many reconstructions against one truth, and a job's
+    evaluation asks for each truth twice (the per-frame figures and the flicker); the occupancy queries cost
+    more than the scoring."""
     h = hashlib.blake2b(digest_size=16)
     h.update(np.ascontiguousarray(truth.vertices_m).tobytes())
     h.update(np.ascontiguousarray(truth.triangles).tobytes())
     key = h.digest()
-    hit = _OUTER_CACHE.get(key)
+    hit = _BURIED_CACHE.get(key)
     if hit is None:
-        hit = outer_surface(truth)
-        _OUTER_CACHE[key] = hit
-        while len(_OUTER_CACHE) > _OUTER_CACHE_SIZE:
-            _OUTER_CACHE.popitem(last=False)
+        hit = buried_triangles(truth)
+        _BURIED_CACHE[key] = hit
+        while len(_BURIED_CACHE) > _BURIED_CACHE_SIZE:
+            _BURIED_CACHE.popitem(last=False)
     else:
-        _OUTER_CACHE.move_to_end(key)
+        _BURIED_CACHE.move_to_end(key)
     return hit
+
+
+def _outer_surface_cached(truth: MeshData) -> tuple[MeshData, float]:
+    """:func:`outer_surface` of a truth mesh, its buried triangles from :func:`buried_triangles_cached`."""
+    return outer_surface(truth, buried_triangles_cached(truth))
 
 
 def evaluate(

@@ -101,9 +101,11 @@ def buried_triangles(mesh: MeshData) -> npt.NDArray[np.bool_]:
     return buried
 
 
-def outer_surface(mesh: MeshData) -> tuple[MeshData, float]:
-    """The mesh without its buried triangles (:func:`buried_triangles`), and the share of its area they held."""
-    buried = buried_triangles(mesh)
+def outer_surface(mesh: MeshData, buried: npt.NDArray[np.bool_] | None = None) -> tuple[MeshData, float]:
+    """The mesh without its buried triangles (:func:`buried_triangles`, or ``buried`` if given), and the share
+    of its area they held."""
+    if buried is None:
+        buried = buried_triangles(mesh)
     if not buried.any():
         return mesh, 0.0
     area = np.linalg.norm(mesh.face_cross(), axis=1)

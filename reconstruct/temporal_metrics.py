@@ -38,8 +38,7 @@ import numpy.typing as npt
 
 from reconstruct.errors import GroundTruthError, ReconstructError
 from reconstruct.meshdata import MeshData
-from reconstruct.metrics import DEFAULT_SEED, SurfaceQuery
-from reconstruct.solid import buried_triangles
+from reconstruct.metrics import DEFAULT_SEED, SurfaceQuery, buried_triangles_cached
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -175,7 +174,9 @@ class FlickerMeter:
             )
         if recon.n_triangles == 0:
             raise ReconstructError(f"the reconstruction of frame {key} is empty (no triangles)")
-        outer = ~buried_triangles(truth) if self.outer_truth else np.ones(truth.n_triangles, dtype=bool)
+        outer = (
+            ~buried_triangles_cached(truth) if self.outer_truth else np.ones(truth.n_triangles, dtype=bool)
+        )
         if self._points is None or self._triangles is None:
             self._points = sample_surface_points(truth, self.n_samples, self.seed, outer)
             self._triangles = truth.triangles

@@ -139,7 +139,7 @@ def test_an_open_truth_surface_has_nothing_buried() -> None:
 
 
 def test_a_remembered_outer_surface_is_never_served_for_another_truth() -> None:
-    """evaluate() remembers the outer surface of its last truths: scoring against the same truth again gives the
+    """evaluate() remembers the buried triangles of its last truths: scoring against the same truth again gives the
     same figures, a truth moved by 5 cm is not served the remembered one, and with the memory cleared the figures
     are the same."""
     from reconstruct import metrics
@@ -152,6 +152,6 @@ def test_a_remembered_outer_surface_is_never_served_for_another_truth() -> None:
     assert evaluate(a, truth, n_samples=5_000) == first
     other = evaluate(a, moved, n_samples=5_000)
     assert other["accuracy_cm"] > first["accuracy_cm"] + 1.0
-    metrics._OUTER_CACHE.clear()
+    metrics._BURIED_CACHE.clear()
     assert evaluate(a, moved, n_samples=5_000) == other
     assert evaluate(a, truth, n_samples=5_000) == first
